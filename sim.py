@@ -1,0 +1,1081 @@
+"""sim.py: a headless MuJoCo tabletop with a UR5-style arm, three RGB-D cameras and the task suite.
+
+This replaces RLBench/CoppeliaSim for the Hiveformer reference implementation (Guhur et al.,
+CoRL 2022). It provides what the paper's Sec. 3 "Problem Definition" assumes of the simulator:
+observations o_t = RGB images I_t^k and world-frame point clouds P_t^k aligned pixel for pixel
+(K = 3 cameras: left_shoulder, right_shoulder, wrist), macro-step actions a_t = gripper pose
+(xyz + quaternion, world frame) + open/closed state executed by an IK-based controller, the grasp
+rule ("an object is grasped when it is located between the gripper's two fingers and the gripper
+is closing"), the planner retries of appendix C (up to 10 IK restarts), the task categories of
+appendix B and the multi-variation tasks push_buttons / tower of appendix C (100 train / 100
+unseen variations, synthetic and corrupted instructions of Table 7).
+
+Commands
+    python sim.py --task push_buttons --seed 0 --save scene.png   # camera views + depth, side by side
+    python sim.py --bench                                          # median observation / macro-step time
+    python -m pytest tests/test_sim.py
+
+API (see /tmp/contract.md, "sim.py"):
+    env = sim.make("push_buttons", image_size=128, cameras=sim.CAMERAS, render_depth=True,
+                   record_dense=False)
+    obs, info = env.reset(seed=0, options={"variation": 3})     # id, or {"buttons": ["red", "azure"]}
+    obs, reward, terminated, truncated, info = env.step([x, y, z, qx, qy, qz, qw, gripper_open])
+    env.privileged()   # ground-truth state for scripted experts (documented on each task class)
+    env.close()
+Frames and conventions
+    * World frame = the UR controller's "base" frame: origin at the robot base on the table top
+      (table surface z = 0), x points away from the robot into the workspace, z up. The DH chain is
+      mounted rotated by pi about z (as the real UR "base" frame is relative to the DH base_link).
+    * Gripper (TCP) frame: origin between the fingertip pads, z = approach direction (palm ->
+      fingertips), y = direction along which the fingers open/close, x = y cross z. The identity
+      quaternion points the gripper straight up; DOWN_QUAT = (1, 0, 0, 0) (xyzw, a rotation of pi
+      about world x) points it straight down with its x along world +x and fingers along world y.
+    * Cameras: intrinsics/extrinsics in the OpenCV convention (x right, y down, z forward),
+      extrinsics camera-to-world; pixel (u, v) = (column, row); principal point ((W-1)/2, (H-1)/2);
+      depth = planar z in metres; pcd[k, v, u] = world point of that pixel.
+Additions to the contract (documented here)
+    * render_depth=False omits "depth" and "pcd" from observations.
+    * info["dense"]["gripper_open"] is the *commanded* gripper state at each control tick (20 Hz);
+      it changes at the first tick of the gripper phase, while the arm holds still.
+    * sim.PALETTE, sim.SYNONYMS, sim.CATEGORIES, sim.HOME_TCP, env.task_state (per-episode task state).
+    * Failures: "invalid_action", "unreachable", "ik_failed", "wrong_button", "wrong_order",
+      "object_off_table".
+
+Deviations from the paper
+    * MuJoCo instead of CoppeliaSim/PyRep/RLBench; all geometry is primitive (boxes, capsules,
+      cylinders, spheres), no meshes; tasks are tabletop analogues of the RLBench ones.
+    * A UR5 kinematic chain (DH of REFERENCE.md sec. 4) with an RG2-like parallel gripper, not a
+      Franka Panda; joint position actuators with gravity compensation.
+    * The OMPL planner is replaced by damped-least-squares IK (up to 10 random restarts, seeded from
+      the env rng) and a minimum-jerk joint-space path simulated with physics: no collision
+      avoidance, so the arm pushes whatever is in the way (and can therefore push objects on
+      purpose). Arm links collide with task objects only (not with the table or themselves).
+    * Grasping uses the paper's rule literally: an object touching both fingers when the gripper
+      has closed is welded to the hand (an equality constraint) until the gripper opens.
+    * Success is checked at the end of each macro-step on the physics state (RLBench checks every
+      simulation step); button presses are detected on every physics tick.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import abc
+import argparse
+import dataclasses
+import math
+import statistics
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import mujoco
+import numpy as np
+
+# ----------------------------------------------------------------------------------------------
+# Constants
+# ----------------------------------------------------------------------------------------------
+CAMERAS = ("left_shoulder", "right_shoulder", "wrist")
+CATEGORIES = ("planning", "tools", "long_term", "rotation_invariant", "motion_planner",
+              "multimodal", "precision", "screw", "visual_occlusion")  # appendix B
+PALETTE: dict[str, tuple[float, float, float]] = {  # RLBench's 20 colours (REFERENCE.md sec. 3)
+    "red": (1, 0, 0), "maroon": (.5, 0, 0), "lime": (0, 1, 0), "green": (0, .5, 0),
+    "blue": (0, 0, 1), "navy": (0, 0, .5), "yellow": (1, 1, 0), "cyan": (0, 1, 1),
+    "magenta": (1, 0, 1), "silver": (.75, .75, .75), "gray": (.5, .5, .5), "orange": (1, .5, 0),
+    "olive": (.5, .5, 0), "purple": (.5, 0, .5), "teal": (0, .5, .5), "azure": (0, .5, 1),
+    "violet": (.5, 0, 1), "rose": (1, 0, .5), "black": (0, 0, 0), "white": (1, 1, 1)}
+SYNONYMS: dict[str, str] = {  # "corrupted" colour words, never used by the synthetic templates
+    "red": "crimson", "maroon": "dark red", "lime": "bright green", "green": "dark green",
+    "blue": "bright blue", "navy": "dark blue", "yellow": "lemon", "cyan": "aqua",
+    "magenta": "fuchsia", "silver": "light gray", "gray": "medium gray", "orange": "tangerine",
+    "olive": "dark yellow", "purple": "plum", "teal": "dark cyan", "azure": "light blue",
+    "violet": "indigo", "rose": "hot pink", "black": "jet black", "white": "snow white"}
+COLOURS = tuple(PALETTE)
+
+WORKSPACE = (np.array([0.15, -0.55, 0.0]), np.array([0.85, 0.55, 0.65]))  # TCP position box (m)
+DOWN_QUAT = np.array([1.0, 0.0, 0.0, 0.0])  # xyzw: gripper z pointing to world -z
+HOME_TCP = np.array([0.35, 0.0, 0.35])  # TCP position of the home pose (gripper down)
+# UR5 DH parameters (REFERENCE.md sec. 4): T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)
+UR5_D = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
+UR5_A = (0.0, -0.425, -0.39225, 0.0, 0.0, 0.0)
+UR5_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+JOINT_RANGE = ((-math.pi, math.pi), (-math.pi, 0.0), (-2.8, 2.8),
+               (-2 * math.pi, 2 * math.pi), (-2 * math.pi, 2 * math.pi), (-2 * math.pi, 2 * math.pi))
+TCP_OFFSET = 0.125  # flange -> TCP along the tool z axis (m)
+FINGER_TRAVEL = 0.055  # each finger; opening = 2 * travel in [0, 0.11] m like the RG2
+TIMESTEP = 0.002  # physics step (s)
+TICK_STEPS = 25  # physics steps per control tick: 0.05 s, RLBench's 20 Hz
+IK_TOL_POS, IK_TOL_ROT = 1e-3, math.radians(0.5)
+IK_RESTARTS = 10
+TABLE_X, TABLE_Y = (-0.3, 1.0), (-0.75, 0.75)
+# Collision bits: contact if (contype_a & conaffinity_b) or (contype_b & conaffinity_a)
+TABLE_BITS = 'contype="1" conaffinity="10"'   # table: objects, gripper
+OBJ_BITS = 'contype="2" conaffinity="15"'     # objects: everything
+ARM_BITS = 'contype="4" conaffinity="2"'      # arm links: objects only
+GRIP_BITS = 'contype="8" conaffinity="3"'     # gripper: table, objects
+VISUAL = 'contype="0" conaffinity="0"'
+
+
+# ----------------------------------------------------------------------------------------------
+# Small math helpers (quaternions: xyzw at the API, wxyz inside MuJoCo)
+# ----------------------------------------------------------------------------------------------
+def xyzw_to_wxyz(q: Sequence[float]) -> np.ndarray:
+    return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
+
+
+def wxyz_to_xyzw(q: Sequence[float]) -> np.ndarray:
+    return np.array([q[1], q[2], q[3], q[0]], dtype=np.float64)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of wxyz quaternions."""
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, a, b)
+    return out
+
+
+def mat_to_quat(mat: np.ndarray) -> np.ndarray:
+    """3x3 rotation -> wxyz quaternion."""
+    out = np.zeros(4)
+    mujoco.mju_mat2Quat(out, np.ascontiguousarray(mat, dtype=np.float64).reshape(9))
+    return out
+
+
+def quat_to_mat(q_wxyz: np.ndarray) -> np.ndarray:
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(q_wxyz, dtype=np.float64))
+    return out.reshape(3, 3)
+
+
+def rotation_error(q_target: np.ndarray, q_current: np.ndarray) -> np.ndarray:
+    """World-frame rotation vector taking q_current to q_target (both wxyz)."""
+    conj = q_current * np.array([1, -1, -1, -1])
+    e = quat_mul(q_target, conj)
+    if e[0] < 0:
+        e = -e
+    s = np.linalg.norm(e[1:])
+    return np.zeros(3) if s < 1e-12 else e[1:] * (2 * math.atan2(s, e[0]) / s)
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
+
+
+def _look_at_xyaxes(pos: Sequence[float], target: Sequence[float], up=(0, 0, 1)) -> str:
+    """MJCF xyaxes for a camera at pos looking at target (MuJoCo cameras look along -z)."""
+    f = np.asarray(target, float) - np.asarray(pos, float)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    return " ".join(f"{v:.6f}" for v in (*x, *y))
+
+
+def _fmt(v: Sequence[float]) -> str:
+    return " ".join(f"{float(x):.6g}" for x in v)
+
+
+def _rgba(colour: str, alpha: float = 1.0) -> np.ndarray:
+    return np.array([*PALETTE[colour], alpha])
+
+
+# ----------------------------------------------------------------------------------------------
+# MJCF: table, UR5 chain, RG2-like gripper, cameras
+# ----------------------------------------------------------------------------------------------
+def _arm_xml() -> str:
+    """Nested UR5 links. Body link_i sits at DH frame i-1 and its hinge turns about its own z (DH
+    theta_i); its child sits at Tz(d_i) Tx(a_i) Rx(alpha_i), i.e. pos (a_i, 0, d_i), quat Rx(alpha_i).
+    "hand" is DH frame 6 (the flange), z along the tool axis."""
+    radius = (0.06, 0.055, 0.045, 0.04, 0.04, 0.04)
+    body, pose = "", 'pos="0 0 0"'
+    for i in range(6):
+        a, d, al = UR5_A[i], UR5_D[i], UR5_ALPHA[i]
+        lo, hi = JOINT_RANGE[i]
+        r = radius[i]
+        body += (f'<body name="link{i + 1}" {pose} gravcomp="1">'
+                 f'<joint name="{JOINT_NAMES[i]}" axis="0 0 1" range="{lo:.6f} {hi:.6f}" armature="0.1"/>'
+                 f'<geom type="cylinder" size="{r * 1.15:.4f} {r:.4f}" material="joint" {ARM_BITS}/>'
+                 f'<geom type="capsule" fromto="0 0 0 {a} 0 {d}" size="{r * 0.85:.4f}" material="link" {ARM_BITS}/>')
+        pose = f'pos="{a} 0 {d}" quat="{math.cos(al / 2):.12f} {math.sin(al / 2):.12f} 0 0"'
+    closing = "</body>" * 6
+    wrist_cam = _look_at_xyaxes((0.05, 0, 0.065), (0, 0, 0.3), up=(1, 0, 0))
+    gripper = f"""
+      <body name="hand" {pose} gravcomp="1">
+        <geom type="cylinder" size="0.035 0.015" pos="0 0 0.015" material="joint" {GRIP_BITS}/>
+        <geom type="box" size="0.03 0.07 0.02" pos="0 0 0.05" material="gripper" {GRIP_BITS}/>
+        <camera name="wrist" pos="0.05 0 0.065" xyaxes="{wrist_cam}" fovy="70"/>
+        <site name="tcp" pos="0 0 {TCP_OFFSET}" size="0.004" rgba="1 0 0 0"/>
+        <body name="finger_left" pos="0 0 0.07" gravcomp="1">
+          <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_TRAVEL}" armature="0.01" damping="2"/>
+          <geom name="finger_left" type="box" size="0.012 0.005 0.035" pos="0 0.005 0.035" material="finger" friction="1.5" {GRIP_BITS}/>
+        </body>
+        <body name="finger_right" pos="0 0 0.07" gravcomp="1">
+          <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_TRAVEL}" armature="0.01" damping="2"/>
+          <geom name="finger_right" type="box" size="0.012 0.005 0.035" pos="0 -0.005 0.035" material="finger" friction="1.5" {GRIP_BITS}/>
+        </body>
+      </body>"""
+    base = (f'<body name="base" quat="0 0 0 1"><geom type="cylinder" size="0.075 0.01" pos="0 0 0.01" '
+            f'material="joint" {VISUAL}/>')
+    return base + body + gripper + closing + "</body>"
+
+
+def _scene_xml(task: "Task", height: int, width: int) -> str:
+    lo_s = np.array([0.05, 0.6, 0.85])  # left shoulder (robot's left = +y)
+    look = (0.5, 0.0, 0.05)
+    cams = "".join(
+        f'<camera name="{n}" pos="{_fmt(p)}" xyaxes="{_look_at_xyaxes(p, look)}" fovy="50"/>'
+        for n, p in (("left_shoulder", lo_s), ("right_shoulder", lo_s * [1, -1, 1])))
+    tx, ty = TABLE_X, TABLE_Y
+    table = (f'<geom name="table" type="box" size="{(tx[1] - tx[0]) / 2} {(ty[1] - ty[0]) / 2} 0.02" '
+             f'pos="{(tx[0] + tx[1]) / 2} 0 -0.02" material="table" {TABLE_BITS}/>')
+    legs = "".join(f'<geom type="box" size="0.03 0.03 0.365" pos="{x} {y} -0.405" material="leg" {VISUAL}/>'
+                   for x in (tx[0] + 0.05, tx[1] - 0.05) for y in (ty[0] + 0.05, ty[1] - 0.05))
+    act = "".join(f'<position joint="{j}" kp="4000" kv="250" forcerange="-400 400" ctrlrange="{lo} {hi}"/>'
+                  for j, (lo, hi) in zip(JOINT_NAMES, JOINT_RANGE))
+    act += "".join(f'<position joint="{f}" kp="400" kv="10" forcerange="-25 25" ctrlrange="0 {FINGER_TRAVEL}"/>'
+                   for f in ("finger_left", "finger_right"))
+    welds = "".join(f'<weld name="grasp_{b}" body1="hand" body2="{b}" active="false"/>' for b in task.graspables)
+    return f"""<mujoco model="hiveformer_{task.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" impratio="5"/>
+  <statistic extent="1" center="0.4 0 0.2"/>
+  <visual><global offwidth="{width}" offheight="{height}"/><quality offsamples="0" shadowsize="1024"/>
+    <map znear="0.01" zfar="4"/><headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
+  <default><geom density="800" solref="0.004 1"/></default>
+  <asset>
+    <texture name="floor" type="2d" builtin="checker" rgb1="0.25 0.27 0.3" rgb2="0.3 0.32 0.35" width="256" height="256"/>
+    <material name="floor" texture="floor" texrepeat="8 8"/>
+    <material name="table" rgba="0.72 0.6 0.45 1"/><material name="leg" rgba="0.3 0.25 0.2 1"/>
+    <material name="link" rgba="0.7 0.78 0.85 1"/><material name="joint" rgba="0.25 0.3 0.38 1"/>
+    <material name="gripper" rgba="0.15 0.15 0.17 1"/><material name="finger" rgba="0.55 0.55 0.6 1"/>
+  </asset>
+  <worldbody>
+    <light pos="0.4 0 2.2" dir="0 0 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
+    <geom name="floor" type="plane" size="4 4 0.1" pos="0 0 -0.77" material="floor" {VISUAL}/>
+    {table}{legs}{cams}
+    {_arm_xml()}
+    {task.xml()}
+  </worldbody>
+  <actuator>{act}</actuator>
+  <equality>{welds}</equality>
+  {task.extra_xml()}
+</mujoco>"""
+
+
+def _parse_image_size(image_size: int | Sequence[int]) -> tuple[int, int]:
+    hw = (image_size, image_size) if isinstance(image_size, (int, np.integer)) else tuple(image_size)
+    if len(hw) != 2 or not all(isinstance(v, (int, np.integer)) and 1 <= v for v in hw) \
+            or hw[0] > 720 or hw[1] > 1280:
+        raise ValueError(f"image_size must be an int or (H, W) with H <= 720, W <= 1280, got {image_size!r}")
+    return int(hw[0]), int(hw[1])
+
+
+# ----------------------------------------------------------------------------------------------
+# Environment
+# ----------------------------------------------------------------------------------------------
+class Env:
+    """One task scene with its own MjModel, MjData and GL context (see the module docstring)."""
+
+    def __init__(self, task: "Task", image_size: int | Sequence[int] = 128,
+                 cameras: Sequence[str] = CAMERAS, render_depth: bool = True, record_dense: bool = False):
+        for c in cameras:
+            if c not in CAMERAS:
+                raise ValueError(f"unknown camera {c!r}; available: {CAMERAS}")
+        self.task, self.cameras = task, tuple(cameras)
+        self.height, self.width = _parse_image_size(image_size)
+        self.render_depth, self.record_dense = render_depth, record_dense
+        self.model = mujoco.MjModel.from_xml_string(_scene_xml(task, self.height, self.width))
+        self.data = mujoco.MjData(self.model)
+        self.ik_data = mujoco.MjData(self.model)
+        m = self.model
+        assert [m.joint(i).name for i in range(8)] == [*JOINT_NAMES, "finger_left", "finger_right"]
+        self.tcp_site = m.site("tcp").id
+        self.hand_body = m.body("hand").id
+        self.finger_geoms = (m.geom("finger_left").id, m.geom("finger_right").id)
+        self.weld_ids = {b: m.equality(f"grasp_{b}").id for b in task.graspables}
+        self.cam_ids = [m.camera(c).id for c in self.cameras]
+        self.arm_lo = np.array([r[0] for r in JOINT_RANGE])
+        self.arm_hi = np.array([r[1] for r in JOINT_RANGE])
+        # Rendering: one GL context, one MjrContext, colour + depth read in one pass per camera.
+        self._gl = mujoco.GLContext(self.width, self.height)
+        self._gl.make_current()
+        self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR  # 0 = far plane
+        self._scene = mujoco.MjvScene(m, maxgeom=2000)
+        self._vopt = mujoco.MjvOption()
+        self._cam = mujoco.MjvCamera()
+        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
+        self._znear = m.vis.map.znear * m.stat.extent
+        self._zfar = m.vis.map.zfar * m.stat.extent
+        f = [0.5 * self.height / math.tan(math.radians(m.cam_fovy[c]) / 2) for c in self.cam_ids]
+        self.intrinsics = np.stack([np.array([[fk, 0, (self.width - 1) / 2], [0, fk, (self.height - 1) / 2],
+                                              [0, 0, 1]]) for fk in f]).astype(np.float32)  # (K,3,3)
+        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))  # (H,W) each
+        self._rays = np.stack([np.stack([(u - (self.width - 1) / 2) / fk, (v - (self.height - 1) / 2) / fk,
+                                         np.ones_like(u, float)], -1) for fk in f])  # (K,H,W,3)
+        self._rgb_buf = np.empty((self.height, self.width, 3), np.uint8)
+        self._depth_buf = np.empty((self.height, self.width), np.float32)
+        self.home_q = _home_q(self)
+        self.rng = np.random.default_rng()
+        self.task_state: dict[str, Any] = {}
+        self.spec: dict = {}
+        self.variation_id: int | None = None
+        self._steps, self._done, self._gripper_cmd = 0, True, 1.0
+        self._held: str | None = None
+        self._dense: dict[str, list] | None = None
+
+    # --- lookups used by tasks -------------------------------------------------------------
+    def qpos(self, joint: str) -> np.ndarray:
+        j = self.model.joint(joint)
+        n = {0: 7, 1: 4, 2: 1, 3: 1}[int(j.type[0])]
+        return self.data.qpos[j.qposadr[0]:j.qposadr[0] + n]
+
+    def set_free_pose(self, body: str, pos: Sequence[float], quat_wxyz: Sequence[float] = (1, 0, 0, 0)) -> None:
+        self.qpos(body)[:] = [*pos, *quat_wxyz]  # free joints are named after their body
+
+    def set_colour(self, geoms: Sequence[str], colour: str) -> None:
+        for g in geoms:
+            self.model.geom(g).rgba[:] = _rgba(colour)
+
+    def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position and wxyz quaternion of a body."""
+        b = self.data.body(body)
+        return b.xpos.copy(), b.xquat.copy()
+
+    def tcp_pose(self) -> np.ndarray:
+        """(7,) TCP xyz + xyzw quaternion."""
+        q = mat_to_quat(self.data.site_xmat[self.tcp_site])
+        return np.concatenate([self.data.site_xpos[self.tcp_site], wxyz_to_xyzw(q)])
+
+    @property
+    def held(self) -> str | None:
+        return self._held
+
+    # --- episode API -----------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        options = options or {}
+        self.variation_id, self.spec = self.task.resolve_variation(options.get("variation", 0))
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.eq_active[:] = 0
+        self._held, self._gripper_cmd = None, 1.0
+        d.qpos[:6] = d.ctrl[:6] = self.home_q
+        d.qpos[6:8] = d.ctrl[6:8] = FINGER_TRAVEL
+        self.task_state = {}
+        self.task.reset(self, self.rng, self.spec)
+        mujoco.mj_forward(m, d)
+        for _ in range(50):  # let objects settle on the table
+            mujoco.mj_step(m, d)
+        self._steps, self._done = 0, False
+        return self._observe(), self._info(success=False, failure=None)
+
+    def step(self, action: Sequence[float]) -> tuple[dict, float, bool, bool, dict]:
+        if self._done:
+            raise RuntimeError("episode has ended: call env.reset() before env.step()")
+        self._steps += 1
+        failure = self._execute(action)
+        success = failure is None and self.task.success(self)
+        terminated = success or failure is not None
+        truncated = not terminated and self._steps >= self.task.max_steps
+        self._done = terminated or truncated
+        info = self._info(success=success, failure=failure)
+        return self._observe(), float(success), terminated, truncated, info
+
+    def privileged(self) -> dict:
+        """Ground truth for scripted experts: the task's dict (see each Task.privileged) plus
+        tcp_pose (7,), gripper_open, joint_positions (6,), held (body name or None)."""
+        out = self.task.privileged(self)
+        out.update(tcp_pose=self.tcp_pose(), gripper_open=self._gripper_cmd,
+                   joint_positions=self.data.qpos[:6].copy(), held=self._held)
+        return out
+
+    def close(self) -> None:
+        if getattr(self, "_gl", None) is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _info(self, success: bool, failure: str | None) -> dict:
+        info = {"instructions": self.task.instructions(self.spec), "success": bool(success), "failure": failure,
+                "variation": {"id": self.variation_id, "spec": self.spec}, "step": self._steps}
+        if self.record_dense and self._dense is not None:
+            info["dense"] = {k: np.asarray(v, np.float32) for k, v in self._dense.items()}
+        return info
+
+    # --- observation -----------------------------------------------------------------------
+    def _observe(self) -> dict:
+        m, d = self.model, self.data
+        K, H, W = len(self.cameras), self.height, self.width
+        rgb = np.empty((K, H, W, 3), np.uint8)
+        depth = np.empty((K, H, W), np.float32)
+        extr = np.zeros((K, 4, 4), np.float64)
+        self._gl.make_current()
+        self._cam.fixedcamid = self.cam_ids[0]
+        mujoco.mjv_updateScene(m, d, self._vopt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        for k, cid in enumerate(self.cam_ids):
+            self._cam.fixedcamid = cid
+            mujoco.mjv_updateCamera(m, d, self._cam, self._scene)
+            mujoco.mjr_render(self._rect, self._scene, self._ctx)
+            mujoco.mjr_readPixels(self._rgb_buf, self._depth_buf if self.render_depth else None,
+                                  self._rect, self._ctx)  # one render pass: both buffers
+            rgb[k] = self._rgb_buf[::-1]  # OpenGL rows start at the bottom
+            depth[k] = self._depth_buf[::-1]
+            extr[k, :3, :3] = d.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])  # MuJoCo -> OpenCV axes
+            extr[k, :3, 3] = d.cam_xpos[cid]
+            extr[k, 3, 3] = 1.0
+        obs = {"rgb": rgb, "gripper_pose": self.tcp_pose().astype(np.float32),
+               "gripper_open": np.float32(self._gripper_cmd), "intrinsics": self.intrinsics.copy(),
+               "extrinsics": extr.astype(np.float32), "joint_positions": d.qpos[:6].astype(np.float32)}
+        if self.render_depth:
+            n, f = self._znear, self._zfar
+            z = (n * f) / (depth.astype(np.float64) * (f - n) + n)  # reversed-Z buffer -> metres (K,H,W)
+            cam_pts = self._rays * z[..., None]  # (K,H,W,3) camera frame, OpenCV axes
+            pcd = np.einsum("kij,khwj->khwi", extr[:, :3, :3], cam_pts) + extr[:, None, None, :3, 3]
+            obs["depth"] = z.astype(np.float32)
+            obs["pcd"] = pcd.astype(np.float32)  # (K,H,W,3) world frame
+        return obs
+
+    # --- inverse kinematics ----------------------------------------------------------------
+    def _tcp_fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TCP position and wxyz quaternion for arm joints q (on ik_data; the simulation is untouched)."""
+        self.ik_data.qpos[:6] = q
+        mujoco.mj_kinematics(self.model, self.ik_data)
+        return self.ik_data.site_xpos[self.tcp_site].copy(), mat_to_quat(self.ik_data.site_xmat[self.tcp_site])
+
+    def solve_ik(self, pos: np.ndarray, quat_wxyz: np.ndarray, q_init: np.ndarray,
+                 restarts: int = IK_RESTARTS, iters: int = 60) -> np.ndarray | None:
+        """Damped least squares on the TCP site from q_init, then up to `restarts` random seeds drawn
+        from the env rng (appendix C: the planner is retried up to 10 times)."""
+        m, d = self.model, self.ik_data
+        d.qpos[:] = self.data.qpos
+        for attempt in range(restarts + 1):
+            q = q_init.copy() if attempt == 0 else self.rng.uniform(self.arm_lo, self.arm_hi)
+            lam = 0.05
+            for _ in range(iters):
+                p, quat = self._tcp_fk(q)
+                e_pos, e_rot = pos - p, rotation_error(quat_wxyz, quat)
+                if np.linalg.norm(e_pos) < IK_TOL_POS and np.linalg.norm(e_rot) < IK_TOL_ROT:
+                    return q
+                axes = d.xaxis[:6]  # (6,3) world axes of the 6 arm joints
+                anchors = d.xanchor[:6]  # (6,3)
+                jac = np.concatenate([np.cross(axes, p - anchors).T, axes.T])  # (6,6) [J_pos; J_rot]
+                err = np.concatenate([e_pos, e_rot])
+                dq = jac.T @ np.linalg.solve(jac @ jac.T + lam ** 2 * np.eye(6), err)
+                q = np.clip(q + np.clip(dq, -0.5, 0.5), self.arm_lo, self.arm_hi)
+        return None
+
+    # --- macro-step execution (move arm, then gripper) -------------------------------------
+    def _execute(self, action: Sequence[float]) -> str | None:
+        """Runs one macro-step; returns a failure name or None. Task on_tick hooks run every physics step."""
+        self._dense = {k: [] for k in ("joint_velocities", "gripper_open", "gripper_pose", "joint_positions")} \
+            if self.record_dense else None
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (8,) or not np.all(np.isfinite(a)):
+            return "invalid_action"
+        pos, qn = a[:3], np.linalg.norm(a[3:7])
+        if qn < 1e-8:
+            return "invalid_action"
+        quat = xyzw_to_wxyz(a[3:7] / qn)
+        if np.any(pos < WORKSPACE[0]) or np.any(pos > WORKSPACE[1]):
+            return "unreachable"
+        q_goal = self.solve_ik(pos, quat, self.data.qpos[:6].copy())
+        if q_goal is None:
+            return "ik_failed"
+        # Joint-space minimum-jerk path, simulated tick by tick (the arm can push objects).
+        q0 = self.data.ctrl[:6].copy()
+        dist = float(np.max(np.abs(q_goal - q0)))
+        n_ticks = int(np.clip(math.ceil(dist / 1.0 / (TICK_STEPS * TIMESTEP)), 6, 60))
+        s = np.arange(1, n_ticks * TICK_STEPS + 1) / (n_ticks * TICK_STEPS)
+        profile = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5  # minimum-jerk
+        path = q0 + profile[:, None] * (q_goal - q0)  # (n_ticks*TICK_STEPS, 6)
+        failure = self._simulate(path)
+        for _ in range(10):  # come to rest at the target
+            if failure is not None or np.max(np.abs(self.data.qvel[:6])) < 0.02:
+                break
+            failure = self._simulate(np.repeat(q_goal[None], TICK_STEPS, 0))
+        # Gripper phase (only when the state changes), the arm holding still.
+        want = 1.0 if a[7] > 0.5 else 0.0
+        if failure is None and want != self._gripper_cmd:
+            self._gripper_cmd = want
+            if want == 1.0 and self._held is not None:
+                self.data.eq_active[self.weld_ids[self._held]] = 0
+                self._held = None
+            self.data.ctrl[6:8] = FINGER_TRAVEL * want
+            failure = self._simulate(np.repeat(q_goal[None], 6 * TICK_STEPS, 0))
+            if want == 0.0:
+                self._grasp()
+        return failure or self.task.failure(self)
+
+    def _simulate(self, path: np.ndarray) -> str | None:
+        """One physics step per row of path (arm joint references); records dense ticks."""
+        m, d, task = self.model, self.data, self.task
+        for i in range(len(path)):
+            d.ctrl[:6] = path[i]
+            mujoco.mj_step(m, d)
+            task.on_tick(self)
+            if "failure" in self.task_state:
+                break
+            if self._dense is not None and (i + 1) % TICK_STEPS == 0:
+                mujoco.mj_kinematics(m, d)
+                self._dense["joint_velocities"].append(d.qvel[:6].copy())
+                self._dense["joint_positions"].append(d.qpos[:6].copy())
+                self._dense["gripper_open"].append(self._gripper_cmd)
+                self._dense["gripper_pose"].append(self.tcp_pose())
+        return self.task_state.get("failure")
+
+    def _grasp(self) -> None:
+        """Grasp rule (Sec. 3): an object touching both fingers after closing gets welded to the hand."""
+        m, d = self.model, self.data
+        if not self.weld_ids or np.sum(d.qpos[6:8]) < 0.004:
+            return
+        n = d.ncon
+        g1, g2 = d.contact.geom1[:n], d.contact.geom2[:n]
+        b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
+        for name, eq in self.weld_ids.items():
+            body = m.body(name).id
+            touching = [np.any(((g1 == f) & (b2 == body)) | ((g2 == f) & (b1 == body))) for f in self.finger_geoms]
+            if all(touching):
+                p1, q1 = d.xpos[self.hand_body], d.xquat[self.hand_body]
+                R1 = d.xmat[self.hand_body].reshape(3, 3)
+                m.eq_data[eq, 3:6] = R1.T @ (d.xpos[body] - p1)  # pose of the object in the hand frame
+                m.eq_data[eq, 6:10] = quat_mul(q1 * np.array([1, -1, -1, -1]), d.xquat[body])
+                d.eq_active[eq] = 1
+                self._held = name
+                return
+
+
+_HOME_Q_CACHE: dict[str, np.ndarray] = {}
+
+
+def _home_q(env: Env) -> np.ndarray:
+    """Joint configuration with the TCP at HOME_TCP pointing down (elbow up), solved once."""
+    if "q" not in _HOME_Q_CACHE:
+        seed = np.array([0.0, -1.3, 1.6, -1.87, -1.57, 0.0])
+        q = env.solve_ik(HOME_TCP, xyzw_to_wxyz(DOWN_QUAT), seed, restarts=0, iters=200)
+        if q is None:
+            raise RuntimeError("home pose IK did not converge")
+        _HOME_Q_CACHE["q"] = q
+    return _HOME_Q_CACHE["q"].copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# Tasks
+# ----------------------------------------------------------------------------------------------
+OBJECT_REGION = (np.array([0.38, -0.25]), np.array([0.66, 0.25]))  # xy where objects are placed
+
+
+def _sample_xy(rng: np.random.Generator, n: int, min_dist: float, lo=OBJECT_REGION[0],
+               hi=OBJECT_REGION[1]) -> np.ndarray:
+    """n positions (n,2) uniformly in [lo, hi], pairwise >= min_dist apart (rejection sampling)."""
+    for _ in range(1000):
+        xy = rng.uniform(lo, hi, size=(n, 2))
+        dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(n) * 1e9
+        if dist.min() >= min_dist:
+            return xy
+    raise RuntimeError(f"could not place {n} objects {min_dist} m apart in {lo}..{hi}")
+
+
+def _other_colours(rng: np.random.Generator, exclude: Sequence[str], n: int) -> list[str]:
+    pool = [c for c in COLOURS if c not in exclude]
+    return [pool[i] for i in rng.choice(len(pool), size=n, replace=False)]
+
+
+class Task(abc.ABC):
+    """Base class. A task is a stateless description; per-episode state lives in env.task_state.
+
+    To add a task, subclass and set name / category / max_steps (/ graspables: free bodies the
+    gripper may weld), then implement:
+      xml()                      MJCF worldbody fragment built from primitives (names must be unique)
+      reset(env, rng, spec)      randomise placement / colours for this seed (write model/data)
+      success(env) -> bool       goal test on the physics state, called after every macro-step
+      privileged(env) -> dict    ground truth a scripted expert needs
+      templates(colours)         instruction strings (colour words are substituted for "corrupted")
+    optionally on_tick(env) (every physics step; set env.task_state["failure"] to end the episode)
+    and failure(env) (after each macro-step). Single-variation tasks keep the default variations.
+    """
+    name: str = ""
+    category: str = ""
+    max_steps: int = 10
+    graspables: tuple[str, ...] = ()
+
+    # --- variations ------------------------------------------------------------------------
+    def variation_specs(self) -> list[dict]:
+        return [{}]
+
+    @property
+    def n_variations(self) -> int:
+        return len(self.variation_specs())
+
+    def variation_ids(self, split: str) -> list[int]:
+        n = self.n_variations
+        if split not in ("train", "test", "all"):
+            raise ValueError(f"split must be 'train', 'test' or 'all', got {split!r}")
+        if n == 1:
+            return [0]
+        return {"train": list(range(n // 2)), "test": list(range(n // 2, n)), "all": list(range(n))}[split]
+
+    def parse_spec(self, spec: dict) -> dict:
+        if spec:
+            raise ValueError(f"task {self.name!r} has a single variation, got spec {spec!r}")
+        return {}
+
+    def resolve_variation(self, v: int | dict) -> tuple[int | None, dict]:
+        """Variation id or spec dict -> (id or None if the spec is not one of the listed, spec)."""
+        specs = self.variation_specs()
+        if isinstance(v, dict):
+            spec = self.parse_spec(v)
+            return (specs.index(spec) if spec in specs else None), spec
+        if isinstance(v, (bool, float)) or not isinstance(v, (int, np.integer)) or not 0 <= v < len(specs):
+            raise ValueError(f"variation {v!r} of task {self.name!r}: expected an id in [0, {len(specs)}) or a spec dict")
+        return int(v), specs[int(v)]
+
+    def instructions(self, spec: dict, kind: str = "synthetic") -> list[str]:
+        if kind not in ("synthetic", "corrupted"):
+            raise ValueError(f"instruction kind must be 'synthetic' or 'corrupted', got {kind!r}")
+        colours = list(next(iter(spec.values()), []))
+        if kind == "corrupted":
+            colours = [SYNONYMS[c] for c in colours]
+        return self.templates(colours)
+
+    # --- to implement ----------------------------------------------------------------------
+    @abc.abstractmethod
+    def xml(self) -> str:
+        """See the class docstring."""
+
+    def extra_xml(self) -> str:
+        """Optional top-level MJCF (e.g. <contact><exclude .../></contact>, tendons)."""
+        return ""
+
+    @abc.abstractmethod
+    def reset(self, env: Env, rng: np.random.Generator, spec: dict) -> None:
+        """See the class docstring."""
+
+    @abc.abstractmethod
+    def success(self, env: Env) -> bool:
+        """See the class docstring."""
+
+    @abc.abstractmethod
+    def privileged(self, env: Env) -> dict:
+        """See the class docstring."""
+
+    @abc.abstractmethod
+    def templates(self, colours: list[str]) -> list[str]:
+        """See the class docstring."""
+
+    def on_tick(self, env: Env) -> None:
+        pass
+
+    def failure(self, env: Env) -> str | None:
+        return env.task_state.get("failure")
+
+
+class ColourSequenceTask(Task):
+    """Multi-variation tasks whose variation is an ordered list of 1-3 distinct palette colours
+    (appendix C). 200 variations: ids 0-99 train, 100-199 unseen test; the two splits share no
+    colour sequence and each holds 10 / 30 / 60 sequences of length 1 / 2 / 3."""
+    key: str = ""  # spec key, e.g. "buttons"
+    variation_seed: int = 0  # fixed: the split never changes
+    per_split = {1: 10, 2: 30, 3: 60}
+
+    def variation_specs(self) -> list[dict]:
+        if "_specs" not in self.__dict__:
+            rng = np.random.default_rng(self.variation_seed)
+            train, test = [], []
+            for length, n in self.per_split.items():
+                seqs: list[tuple[str, ...]] = []
+                while len(seqs) < 2 * n:
+                    seq = tuple(COLOURS[i] for i in rng.choice(len(COLOURS), size=length, replace=False))
+                    if seq not in seqs:
+                        seqs.append(seq)
+                train += seqs[:n]
+                test += seqs[n:]
+            self._specs = [{self.key: list(s)} for s in train + test]
+        return self._specs
+
+    def parse_spec(self, spec: dict) -> dict:
+        if not isinstance(spec, dict) or set(spec) != {self.key}:
+            raise ValueError(f"task {self.name!r} expects a spec {{'{self.key}': [colours]}}, got {spec!r}")
+        seq = spec[self.key]
+        if isinstance(seq, str) or not isinstance(seq, (list, tuple)) or not 1 <= len(seq) <= 3:
+            raise ValueError(f"{self.key} must be a list of 1 to 3 colours, got {seq!r}")
+        for c in seq:
+            if c not in PALETTE:
+                raise ValueError(f"unknown colour {c!r} in {self.key}; palette: {', '.join(COLOURS)}")
+        if len(set(seq)) != len(seq):
+            raise ValueError(f"{self.key} colours must be distinct, got {list(seq)!r}")
+        return {self.key: list(seq)}
+
+
+# --- buttons ----------------------------------------------------------------------------------
+BUTTON_RADIUS, BUTTON_TRAVEL, BUTTON_PRESSED = 0.02, 0.012, 0.003  # cap radius, travel, "pressed" (m)
+BUTTON_TOP = 0.027  # cap top above the table at rest (m)
+
+
+class _ButtonsBase(Task):
+    """Spring-loaded buttons: a coloured base and a coloured cap on a vertical slide joint that
+    springs back, so a pressed button looks like an unpressed one. A press = the cap moved down by
+    more than 3 mm (counted once per push), detected on every physics tick."""
+    n_buttons = 1
+    max_steps = 6
+
+    def xml(self) -> str:
+        return "".join(f"""
+    <body name="button{i}" pos="0.5 {0.2 * i} 0">
+      <geom name="button{i}_base" type="cylinder" size="0.03 0.0075" pos="0 0 0.0075" {OBJ_BITS}/>
+      <body name="button{i}_cap" pos="0 0 {BUTTON_TOP - 0.006}" gravcomp="1">
+        <joint name="button{i}" type="slide" axis="0 0 1" range="{-BUTTON_TRAVEL} 0" stiffness="300" springref="0" damping="3"/>
+        <geom name="button{i}_cap" type="cylinder" size="{BUTTON_RADIUS} 0.006" mass="0.02" {OBJ_BITS}/>
+      </body>
+    </body>""" for i in range(self.n_buttons))
+
+    def extra_xml(self) -> str:  # the cap sinks into its (static) base
+        return "<contact>" + "".join(f'<exclude body1="button{i}" body2="button{i}_cap"/>'
+                                     for i in range(self.n_buttons)) + "</contact>"
+
+    def place_buttons(self, env: Env, rng: np.random.Generator, colours: list[str]) -> None:
+        xy = _sample_xy(rng, self.n_buttons, min_dist=0.12)
+        for i, c in enumerate(colours):
+            env.model.body(f"button{i}").pos[:2] = xy[i]
+            env.set_colour([f"button{i}_base", f"button{i}_cap"], c)
+        env.task_state.update(colours=list(colours), pressed=[], down=np.zeros(self.n_buttons, bool),
+                              adr=np.array([env.model.joint(f"button{i}").qposadr[0] for i in range(self.n_buttons)]))
+
+    def on_tick(self, env: Env) -> None:
+        st = env.task_state
+        z = env.data.qpos[st["adr"]]
+        new = (z < -BUTTON_PRESSED) & ~st["down"]
+        st["down"] = (z < -BUTTON_PRESSED) | (st["down"] & (z < -BUTTON_PRESSED / 2))  # hysteresis
+        for i in np.flatnonzero(new):
+            st["pressed"].append(st["colours"][i])
+            self.check_press(env)
+
+    def check_press(self, env: Env) -> None:
+        pass
+
+    def privileged(self, env: Env) -> dict:
+        """buttons: list of {colour, pos (cap top centre at rest, (3,)), radius, travel, depression
+        (current, m)}; pressed: colours in press order."""
+        st = env.task_state
+        buttons = [{"colour": c, "pos": env.model.body(f"button{i}").pos + [0, 0, BUTTON_TOP],
+                    "radius": BUTTON_RADIUS, "travel": BUTTON_TRAVEL,
+                    "depression": float(-env.data.qpos[st["adr"][i]])} for i, c in enumerate(st["colours"])]
+        return {"buttons": buttons, "pressed": list(st["pressed"])}
+
+
+class PushButton(_ButtonsBase):
+    """push_button (rotation_invariant): one button of a random palette colour; success once it is
+    pressed. privileged(): buttons (one entry), pressed."""
+    name, category, max_steps = "push_button", "rotation_invariant", 6
+
+    def reset(self, env, rng, spec):
+        self.place_buttons(env, rng, _other_colours(rng, [], 1))
+
+    def success(self, env):
+        return len(env.task_state["pressed"]) > 0
+
+    def templates(self, colours):
+        return ["push the button", "press the button", "push down the button"]
+
+
+class PushButtons(_ButtonsBase, ColourSequenceTask):
+    """push_buttons (planning): three buttons of distinct colours; the variation is the ordered list
+    of 1-3 colours to press, the other buttons get other random colours per seed. Success when
+    exactly those buttons were pressed in that order; pressing a button outside the list ends the
+    episode with failure "wrong_button", a listed one out of order with "wrong_order".
+    privileged(): buttons (list of 3), pressed, targets (the colours to press, in order)."""
+    name, category, max_steps = "push_buttons", "planning", 15
+    n_buttons, key, variation_seed = 3, "buttons", 2022
+
+    def reset(self, env, rng, spec):
+        targets = spec["buttons"]
+        colours = list(targets) + _other_colours(rng, targets, 3 - len(targets))
+        colours = [colours[i] for i in rng.permutation(3)]
+        self.place_buttons(env, rng, colours)
+        env.task_state["targets"] = list(targets)
+
+    def check_press(self, env):
+        st = env.task_state
+        pressed, targets = st["pressed"], st["targets"]
+        if pressed[-1] not in targets:
+            st["failure"] = "wrong_button"
+        elif pressed != targets[:len(pressed)]:
+            st["failure"] = "wrong_order"
+
+    def success(self, env):
+        return env.task_state["pressed"] == env.task_state["targets"]
+
+    def privileged(self, env):
+        return {**super().privileged(env), "targets": list(env.task_state["targets"])}
+
+    def templates(self, colours):
+        first, rest = colours[0], colours[1:]
+        return ["push the %s button" % first + "".join(", then push the %s button" % c for c in rest),
+                "press the %s button" % first + "".join(", then press the %s one" % c for c in rest),
+                "push down the button with the %s base" % first + "".join(", then the %s one" % c for c in rest)]
+
+
+# --- reach_target -------------------------------------------------------------------------
+class ReachTarget(Task):
+    """reach_target (rotation_invariant): a red target sphere and two distractor spheres of other
+    random colours float above the table (no collisions); success when the TCP is within 3 cm of
+    the target centre. privileged(): target {pos, radius, colour}, distractors [{pos, radius, colour}]."""
+    name, category, max_steps = "reach_target", "rotation_invariant", 4
+    radius, success_dist = 0.025, 0.03
+    balls = ("target", "distractor0", "distractor1")
+
+    def xml(self):
+        return "".join(f'<body name="{b}" pos="0.5 0 0.2"><geom name="{b}" type="sphere" size="{self.radius}" {VISUAL}/></body>'
+                       for b in self.balls)
+
+    def reset(self, env, rng, spec):
+        colours = ["red"] + _other_colours(rng, ["red"], 2)
+        for _ in range(1000):
+            pts = rng.uniform([0.3, -0.3, 0.1], [0.65, 0.3, 0.4], size=(3, 3))
+            if min(np.linalg.norm(pts[i] - pts[j]) for i in range(3) for j in range(i)) > 0.12:
+                break
+        for b, c, p in zip(self.balls, colours, pts):
+            env.model.body(b).pos[:] = p
+            env.set_colour([b], c)
+        env.task_state["colours"] = colours
+
+    def success(self, env):
+        return bool(np.linalg.norm(env.data.site_xpos[env.tcp_site] - env.model.body("target").pos) < self.success_dist)
+
+    def privileged(self, env):
+        balls = [{"pos": env.model.body(b).pos.copy(), "radius": self.radius, "colour": c}
+                 for b, c in zip(self.balls, env.task_state["colours"])]
+        return {"target": balls[0], "distractors": balls[1:]}
+
+    def templates(self, colours):
+        return ["reach the red target", "reach the red ball", "touch the red sphere with the gripper"]
+
+
+# --- tower ----------------------------------------------------------------------------------
+CUBE_SIZE = 0.05  # edge (m)
+
+
+class Tower(ColourSequenceTask):
+    """tower (long_term): three cubes of distinct colours and a flat square target area; the
+    variation is the ordered list of 1-3 colours, bottom to top. Success when exactly those cubes
+    stand stacked in that order on the target (bottom cube centre inside the target square and on
+    the table, each next cube centred within half an edge on the one below, one edge higher), no
+    other cube on the target and nothing held. Three cubes take > 10 macro-steps (about 4 per cube:
+    above, down + close, up + over the target, down + open, plus retreats), hence long_term and
+    max_steps = 30. A cube falling off the table ends the episode ("object_off_table").
+    privileged(): blocks [{colour, pos (centre), quat (xyzw), size (edge)}], target {pos, size},
+    order (the spec colours, bottom to top)."""
+    name, category, max_steps = "tower", "long_term", 30
+    key, variation_seed = "blocks", 2023
+    graspables = ("block0", "block1", "block2")
+    target_size = 0.08
+
+    def xml(self):
+        cubes = "".join(f"""
+    <body name="block{i}" pos="0.5 {0.1 * i} {CUBE_SIZE / 2}">
+      <joint name="block{i}" type="free"/>
+      <geom name="block{i}" type="box" size="{CUBE_SIZE / 2} {CUBE_SIZE / 2} {CUBE_SIZE / 2}" friction="1 0.01 0.001" {OBJ_BITS}/>
+    </body>""" for i in range(3))
+        h = self.target_size / 2
+        return cubes + (f'<body name="tower_target" pos="0.5 -0.2 0"><geom name="tower_target" type="box" '
+                        f'size="{h} {h} 0.0005" pos="0 0 0.0005" rgba="0.2 0.2 0.25 1" {VISUAL}/></body>')
+
+    def reset(self, env, rng, spec):
+        order = spec["blocks"]
+        colours = list(order) + _other_colours(rng, order, 3 - len(order))
+        colours = [colours[i] for i in rng.permutation(3)]
+        xy = _sample_xy(rng, 4, min_dist=0.11)
+        for i, c in enumerate(colours):
+            env.set_free_pose(f"block{i}", [*xy[i], CUBE_SIZE / 2], yaw_quat(rng.uniform(-math.pi / 4, math.pi / 4)))
+            env.set_colour([f"block{i}"], c)
+        env.model.body("tower_target").pos[:2] = xy[3]
+        env.task_state.update(colours=colours, order=list(order))
+
+    def _cube(self, env, colour):
+        return env.data.body(f"block{env.task_state['colours'].index(colour)}").xpos
+
+    def success(self, env):
+        st, target = env.task_state, env.model.body("tower_target").pos
+        if env.held is not None:
+            return False
+        h = self.target_size / 2
+        below = None
+        for c in st["order"]:
+            p = self._cube(env, c)
+            if below is None:
+                ok = np.all(np.abs(p[:2] - target[:2]) < h) and abs(p[2] - CUBE_SIZE / 2) < 0.01
+            else:
+                ok = np.linalg.norm(p[:2] - below[:2]) < CUBE_SIZE / 2 and abs(p[2] - below[2] - CUBE_SIZE) < 0.01
+            if not ok:
+                return False
+            below = p
+        others = [self._cube(env, c) for c in st["colours"] if c not in st["order"]]
+        return all(np.any(np.abs(p[:2] - target[:2]) >= h) for p in others)
+
+    def failure(self, env):
+        if any(env.data.body(f"block{i}").xpos[2] < -0.05 for i in range(3)):
+            return "object_off_table"
+        return None
+
+    def privileged(self, env):
+        st = env.task_state
+        blocks = [{"colour": c, "pos": env.data.body(f"block{i}").xpos.copy(),
+                   "quat": wxyz_to_xyzw(env.data.body(f"block{i}").xquat), "size": CUBE_SIZE}
+                  for i, c in enumerate(st["colours"])]
+        return {"blocks": blocks, "order": list(st["order"]),
+                "target": {"pos": env.model.body("tower_target").pos.copy(), "size": self.target_size}}
+
+    def templates(self, colours):
+        n = len(colours)
+        cube_s = "block" if n == 1 else "blocks"
+        step = "stack the %s block." % colours[0]
+        if n > 1:
+            step += " stack the %s block on top of it" % colours[1] + (", then add the %s cube." % colours[2] if n > 2 else ".")
+        return ["stack the %s %s" % (", ".join(colours), cube_s), step,
+                "place the %s cube on the target" % colours[0]
+                + "".join(", then put the %s cube on top of it" % c for c in colours[1:])]
+
+
+# ----------------------------------------------------------------------------------------------
+# Registry and module-level API
+# ----------------------------------------------------------------------------------------------
+TASKS: dict[str, Task] = {t.name: t for t in (ReachTarget(), PushButton(), PushButtons(), Tower())}
+for _t in TASKS.values():
+    assert _t.category in CATEGORIES, _t.name
+TASK_SET_DEFINITIONS: dict[str, list[str]] = {
+    "10tasks": ["reach_target", "push_button", "pick_and_lift", "pick_up_cup", "slide_block_to_target",
+                "put_knife_on_chopping_board", "put_money_in_safe", "take_money_out_safe", "stack_wine",
+                "take_umbrella_out_of_umbrella_stand"],  # the paper's multi-task set (Sec. 5.1)
+    "multivariation": ["push_buttons", "tower"],  # appendix C
+}
+
+
+class _TaskSets(dict):
+    """Only sets whose tasks all exist in TASKS are present; asking for an incomplete one names the gap."""
+
+    def __missing__(self, key):
+        if key in TASK_SET_DEFINITIONS:
+            missing = [t for t in TASK_SET_DEFINITIONS[key] if t not in TASKS]
+            raise KeyError(f"task set {key!r} names tasks that are not implemented in sim.TASKS yet: {missing}")
+        raise KeyError(f"unknown task set {key!r}; defined: {sorted(TASK_SET_DEFINITIONS)}")
+
+
+TASK_SETS = _TaskSets({k: v for k, v in TASK_SET_DEFINITIONS.items() if all(t in TASKS for t in v)}
+                      | {"all": list(TASKS)})
+
+
+def get_task(task: str | Task) -> Task:
+    if isinstance(task, Task):
+        return task
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}")
+    return TASKS[task]
+
+
+def make(task: str, image_size: int | Sequence[int] = 128, cameras: Sequence[str] = CAMERAS,
+         render_depth: bool = True, record_dense: bool = False) -> Env:
+    return Env(get_task(task), image_size=image_size, cameras=cameras, render_depth=render_depth,
+               record_dense=record_dense)
+
+
+def variation_ids(task: str, split: str = "all") -> list[int]:
+    return get_task(task).variation_ids(split)
+
+
+def variation_spec(task: str, vid: int) -> dict:
+    return get_task(task).resolve_variation(vid)[1]
+
+
+def instructions(task: str, spec: dict | int, kind: str = "synthetic") -> list[str]:
+    t = get_task(task)
+    return t.instructions(t.resolve_variation(spec)[1], kind)
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI: look at a scene, or benchmark
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class CLIConfig:
+    task: str = "push_buttons"  # task to build
+    seed: int = 0  # episode seed for reset()
+    variation: int = 0  # variation id
+    image_size: int = 128  # square camera resolution
+    save: str = ""  # write the camera views (top row) and depth maps (bottom row) to this PNG
+    bench: bool = False  # print median observation and macro-step times
+    bench_n: int = 30  # number of timed observations / macro-steps
+
+
+def save_views(obs: dict, path: str) -> None:
+    """RGB views side by side, depth (near = bright) below; written atomically."""
+    from PIL import Image
+    rgb = np.concatenate(list(obs["rgb"]), axis=1)  # (H, K*W, 3)
+    rows = [rgb]
+    if "depth" in obs:
+        d = obs["depth"]  # (K, H, W), normalised per camera
+        lo = np.percentile(d, 1, axis=(1, 2), keepdims=True)
+        hi = np.percentile(d, 99, axis=(1, 2), keepdims=True)
+        g = (255 * (1 - np.clip((d - lo) / np.maximum(hi - lo, 1e-6), 0, 1))).astype(np.uint8)
+        g = np.concatenate(list(g), axis=1)  # (H, K*W)
+        rows.append(np.repeat(g[..., None], 3, axis=-1))
+    tmp = path + ".tmp.png"
+    Image.fromarray(np.concatenate(rows, axis=0)).save(tmp)
+    os.replace(tmp, path)
+
+
+def bench(cfg: CLIConfig) -> dict[str, float]:
+    """Median time of one observation (all cameras, RGB + depth + pcd) and of one macro-step's
+    IK + path + physics (no rendering), for free-space targets above the table."""
+    env = make(cfg.task, image_size=cfg.image_size)
+    env.reset(seed=cfg.seed, options={"variation": cfg.variation})
+    t_obs = []
+    for _ in range(cfg.bench_n):
+        t0 = time.perf_counter()
+        env._observe()
+        t_obs.append(time.perf_counter() - t0)
+    rng, t_step, fails = np.random.default_rng(cfg.seed), [], 0
+    for i in range(cfg.bench_n):
+        pos = rng.uniform([0.35, -0.25, 0.1], [0.65, 0.25, 0.4])
+        quat = wxyz_to_xyzw(quat_mul(yaw_quat(rng.uniform(-1.5, 1.5)), xyzw_to_wxyz(DOWN_QUAT)))
+        t0 = time.perf_counter()
+        fails += env._execute([*pos, *quat, float(i % 2)]) is not None
+        t_step.append(time.perf_counter() - t0)
+    env.close()
+    return {"obs_ms": 1e3 * statistics.median(t_obs), "step_ms": 1e3 * statistics.median(t_step), "failures": fails}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(CLIConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action="store_true", help=f"(default {f.default})")
+        else:
+            parser.add_argument(flag, type=type(f.default), default=f.default, help=f"(default {f.default})")
+    cfg = CLIConfig(**vars(parser.parse_args()))
+    if cfg.bench:
+        r = bench(cfg)
+        print(f"{cfg.task} {cfg.image_size}x{cfg.image_size}, {len(CAMERAS)} cameras: median observation "
+              f"{r['obs_ms']:.1f} ms, median macro-step (IK + path + physics) {r['step_ms']:.1f} ms "
+              f"({r['failures']} failed steps)")
+    if cfg.save:
+        env = make(cfg.task, image_size=cfg.image_size)
+        obs, info = env.reset(seed=cfg.seed, options={"variation": cfg.variation})
+        save_views(obs, cfg.save)
+        print(f"wrote {cfg.save}: {', '.join(CAMERAS)}; {info['instructions'][0]!r}")
+        env.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,548 @@
+"""Tests of robot.py: rotations, safety, the ur5 backend against recording fakes of ur_rtde,
+pyrealsense2, pymodbus and pupil-apriltags, the real cameras' crop/resize, calibration, and the
+sim backend end to end (policy loop, --record -> a loadable demos.py episode).
+
+CPU budget: the whole file <= 60 s. No hardware library is installed: the fakes are modules put in
+sys.modules, so robot.py's own import path (and its "pip install" errors) is what runs.
+check_finetune_loop_with_train_py (not collected) is the end-to-end finetune check, to be wired up
+once train.py exists.
+"""
+import json
+import logging
+import math
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import robot
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- independent rotation maths
+def rodrigues(rv):
+    """Rotation matrix of a rotation vector, R = I + sin(t) K + (1 - cos(t)) K^2."""
+    t = np.linalg.norm(rv)
+    if t < 1e-15:
+        return np.eye(3)
+    k = rv / t
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(t) * Kx + (1 - math.cos(t)) * Kx @ Kx
+
+
+def quat_matrix(q):
+    """Rotation matrix of an xyzw quaternion as the sandwich product q v q*, column by column."""
+    x, y, z, w = np.asarray(q) / np.linalg.norm(q)
+
+    def rotate(v):  # q * (v, 0) * conj(q), written out with cross products
+        u = np.array([x, y, z])
+        return v + 2 * w * np.cross(u, v) + 2 * np.cross(u, np.cross(u, v))
+    return np.stack([rotate(e) for e in np.eye(3)], axis=1)
+
+
+def quats_under_test(rng):
+    random = rng.normal(size=(500, 4))
+    near_pi = []
+    for eps in (0.0, 1e-9, 1e-6, 1e-3):
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            a = math.pi - eps
+            near_pi.append(np.concatenate([axis * math.sin(a / 2), [math.cos(a / 2)]]))
+    tiny = [np.array([1e-9, -2e-9, 3e-10, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, -1.0])]
+    down = [np.array([1.0, 0.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0, 0.0])]  # sim.DOWN_QUAT: exactly 180 deg
+    return list(random) + near_pi + tiny + down
+
+
+def test_quat_axis_angle_round_trip_matches_rotation_matrices_including_180_deg():
+    rng = np.random.default_rng(0)
+    for q in quats_under_test(rng):
+        rv = robot.quat_to_axis_angle(q)
+        assert np.linalg.norm(rv) <= math.pi + 1e-12  # UR convention: angle in [0, pi]
+        np.testing.assert_allclose(rodrigues(rv), quat_matrix(q), atol=1e-9)
+        q2 = robot.axis_angle_to_quat(rv)
+        qn = q / np.linalg.norm(q)
+        assert min(np.abs(q2 - qn).max(), np.abs(q2 + qn).max()) < 1e-9  # same rotation: q or -q
+        np.testing.assert_allclose(robot.quat_to_matrix(q), quat_matrix(q), atol=1e-12)
+        q3 = robot.matrix_to_quat(quat_matrix(q))
+        np.testing.assert_allclose(quat_matrix(q3), quat_matrix(q), atol=1e-9)
+    np.testing.assert_allclose(robot.quat_to_axis_angle([1, 0, 0, 0]), [math.pi, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(robot.quat_to_axis_angle([0, 0, 0, 1]), [0, 0, 0], atol=1e-15)
+    with pytest.raises(ValueError, match="norm"):
+        robot.quat_to_axis_angle([0, 0, 0, 0])
+
+
+# ----------------------------------------------------------------------------- fakes
+class FakeUR:
+    """ur_rtde's control + receive interfaces over one shared, recording state."""
+
+    def __init__(self):
+        self.calls = []
+        self.tcp = [0.4, -0.4, 0.3, math.pi, 0.0, 0.0]  # gripper down
+        self.moveL_result, self.protective, self.program_running = True, False, True
+        self.polls_per_move, self.interrupt_at_poll, self.reach_target = 3, None, True
+        self.pending, self.polls = None, 0
+        self.connect_delay = 0.0
+
+    def moveL(self, pose, speed, acceleration, asynchronous):
+        self.calls.append(("moveL", list(pose), speed, acceleration, asynchronous))
+        if not self.moveL_result:
+            return False
+        self.pending, self.polls = list(pose), 0
+        return True
+
+    def getAsyncOperationProgress(self):
+        self.polls += 1
+        if self.interrupt_at_poll == self.polls:
+            raise KeyboardInterrupt
+        if self.pending is not None and self.polls >= self.polls_per_move:
+            if self.reach_target:
+                self.tcp = self.pending
+            self.pending = None
+        return 0 if self.pending is not None else -1
+
+    def stopL(self, a):
+        self.calls.append(("stopL", a))
+        self.pending = None
+
+    def isProgramRunning(self):
+        return self.program_running
+
+    def stopScript(self):
+        self.calls.append(("stopScript",))
+
+    def disconnect(self):
+        self.calls.append(("disconnect",))
+
+    def getActualTCPPose(self):
+        return list(self.tcp)
+
+    def getActualQ(self):
+        return [0.0, -1.3, 1.6, -1.9, -1.6, 0.0]
+
+    def getActualQd(self):
+        return [0.0] * 6 if self.pending is None else [0.5] * 6
+
+    def isProtectiveStopped(self):
+        return self.protective
+
+    def isEmergencyStopped(self):
+        return False
+
+    def getRobotMode(self):
+        return 7
+
+    def getSafetyMode(self):
+        return 3 if self.protective else 1
+
+
+class FakeModbus:
+    """pymodbus' ModbusTcpClient (3.10+ spelling: device_id)."""
+
+    class Result:
+        def __init__(self, registers=None, error=False):
+            self.registers, self.error = registers or [], error
+
+        def isError(self):
+            return self.error
+
+    def __init__(self, host, port=502, timeout=3):
+        self.host, self.port, self.writes, self.reads = host, port, [], []
+        self.registers = {267: 1000, 268: 0}  # width 100.0 mm, idle
+        self.busy_reads = 2  # status reads that report busy after each command
+
+    def connect(self):
+        return True
+
+    def write_registers(self, address, values, *, device_id=0):
+        self.writes.append((address, list(values), device_id))
+        self.busy_left = self.busy_reads
+        if address == 0:
+            self.registers[267] = values[1]
+        return FakeModbus.Result()
+
+    def read_holding_registers(self, address, *, count=1, device_id=0):
+        self.reads.append((address, count, device_id))
+        if address == 268 and getattr(self, "busy_left", 0) > 0:
+            self.busy_left -= 1
+            return FakeModbus.Result([1])
+        return FakeModbus.Result([self.registers[address]])
+
+    def close(self):
+        pass
+
+
+# Synthetic RealSense scene: two cameras looking at the table plane z = 0 of the base frame.
+FULL_K = np.array([[910.0, 0.0, 641.3], [0.0, 908.0, 362.7], [0.0, 0.0, 1.0]])
+DEPTH_SCALE = 0.001
+
+
+def look_at(eye, target):
+    """T_base_cam of an OpenCV camera at `eye` looking at `target` (x right, y down, z forward)."""
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+CAMERA_POSES = [look_at(np.array([0.5, 0.5, 0.6]), [0.5, -0.3, 0.0]),
+                look_at(np.array([0.5, -1.1, 0.6]), [0.5, -0.3, 0.0])]
+
+
+def plane_depth(T_base_cam, K, H=720, W=1280):
+    """Planar depth (m) of the plane z = 0 seen by the camera."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)  # z = 1
+    d = rays @ T_base_cam[:3, :3].T  # (H,W,3) ray directions in the base frame
+    return -T_base_cam[2, 3] / d[..., 2]
+
+
+def make_fake_realsense(usb="3.2", fail_frames=False, gray_levels=(60, 120)):
+    rs = types.ModuleType("pyrealsense2")
+    rs.stream = types.SimpleNamespace(depth="depth", color="color")
+    rs.format = types.SimpleNamespace(z16="z16", bgr8="bgr8")
+    rs.camera_info = types.SimpleNamespace(serial_number="serial", usb_type_descriptor="usb")
+    serials = ["111", "222"]
+    rs.log = []
+
+    class Device:
+        def __init__(self, serial):
+            self.serial = serial
+
+        def get_info(self, what):
+            return self.serial if what == "serial" else usb
+
+        def first_depth_sensor(self):
+            return types.SimpleNamespace(get_depth_scale=lambda: DEPTH_SCALE)
+
+    class Frame:
+        def __init__(self, data):
+            self.data = data
+            intr = types.SimpleNamespace(fx=FULL_K[0, 0], fy=FULL_K[1, 1], ppx=FULL_K[0, 2], ppy=FULL_K[1, 2])
+            self.profile = types.SimpleNamespace(as_video_stream_profile=lambda: types.SimpleNamespace(get_intrinsics=lambda: intr))
+
+        def get_data(self):
+            return self.data
+
+        def __bool__(self):
+            return True
+
+    class Frames:
+        def __init__(self, k):
+            bgr = np.zeros((720, 1280, 3), np.uint8)
+            bgr[..., 0] = gray_levels[k]  # B
+            bgr[..., 2] = 255 - gray_levels[k]  # R: lets a test check the BGR -> RGB swap
+            bgr[:, :, 1] = gray_levels[k]
+            self.color = Frame(bgr)
+            self.depth = Frame(np.round(plane_depth(CAMERA_POSES[k], FULL_K) / DEPTH_SCALE).astype(np.uint16))
+
+        def get_color_frame(self):
+            return self.color
+
+        def get_depth_frame(self):
+            return self.depth
+
+    class Config:
+        def enable_device(self, serial):
+            self.serial = serial
+
+        def enable_stream(self, *args):
+            rs.log.append(("enable_stream", args))
+
+    class Pipeline:
+        def start(self, config):
+            self.k = serials.index(config.serial)
+            self.frames = Frames(self.k)
+            return types.SimpleNamespace(get_device=lambda: Device(config.serial))
+
+        def wait_for_frames(self, timeout_ms):
+            rs.log.append(("wait_for_frames", self.k, timeout_ms))
+            if fail_frames:
+                raise RuntimeError(f"Frame didn't arrive within {timeout_ms}")
+            return self.frames
+
+        def stop(self):
+            rs.log.append(("stop", self.k))
+
+    rs.context = lambda: types.SimpleNamespace(query_devices=lambda: [Device(s) for s in serials])
+    rs.config, rs.pipeline = Config, Pipeline
+    rs.align = lambda stream: types.SimpleNamespace(process=lambda frames: frames)
+    return rs
+
+
+@pytest.fixture
+def hw(monkeypatch, tmp_path):
+    """Fake ur_rtde + pymodbus + pyrealsense2 modules, a calibration file, and a ur5 config."""
+    ur = FakeUR()
+
+    def connect(kind):
+        def make(host):
+            time.sleep(ur.connect_delay)
+            ur.calls.append((kind, host))
+            return ur
+        return make
+    monkeypatch.setitem(sys.modules, "rtde_control", types.SimpleNamespace(RTDEControlInterface=connect("control")))
+    monkeypatch.setitem(sys.modules, "rtde_receive", types.SimpleNamespace(RTDEReceiveInterface=connect("receive")))
+    clients = []
+
+    def modbus_client(*args, **kwargs):
+        clients.append(FakeModbus(*args, **kwargs))
+        return clients[-1]
+    monkeypatch.setitem(sys.modules, "pymodbus", types.ModuleType("pymodbus"))
+    monkeypatch.setitem(sys.modules, "pymodbus.client", types.SimpleNamespace(ModbusTcpClient=modbus_client))
+    rs = make_fake_realsense()
+    monkeypatch.setitem(sys.modules, "pyrealsense2", rs)
+    calib = tmp_path / "calibration.json"
+    robot.save_text_atomic(calib, json.dumps({"cameras": {n: {"T_base_cam": T.tolist()} for n, T in
+                                                          zip(robot.REAL_CAMERAS, CAMERA_POSES)}}))
+    cfg = robot.RobotConfig(backend="ur5", workspace_lo=(0.1, -0.8, 0.02), workspace_hi=(0.8, 0.0, 0.5),
+                            calibration=str(calib), warmup_frames=2, camera_serials=("111", "222"))
+    return types.SimpleNamespace(ur=ur, modbus=clients, rs=rs, cfg=cfg)
+
+
+def moves(ur):
+    return [c for c in ur.calls if c[0] == "moveL"]
+
+
+DOWN = [1.0, 0.0, 0.0, 0.0]
+
+
+# ----------------------------------------------------------------------------- ur5 backend
+def test_ur5_moveL_sends_axis_angle_pose_with_speed_limits_then_gripper(hw):
+    with robot.UR5Robot(hw.cfg) as r:
+        q = robot.quat_mul(np.array(DOWN), np.array([0, 0, math.sin(0.3), math.cos(0.3)]))  # down, yawed 0.6 rad
+        r.move([0.45, -0.35, 0.2, *q, 0.0])
+        (_, pose, speed, acc, asynchronous), = moves(hw.ur)
+        np.testing.assert_allclose(pose[:3], [0.45, -0.35, 0.2])
+        np.testing.assert_allclose(rodrigues(np.array(pose[3:])), quat_matrix(q), atol=1e-9)
+        assert (speed, acc, asynchronous) == (hw.cfg.speed, hw.cfg.acceleration, True)
+        # then the gripper: force 20 N -> 200, width 0 mm, grip command, on unit 65
+        assert hw.modbus[0].writes == [(0, [200, 0, 1], 65)]
+        np.testing.assert_allclose(r.tcp_pose()[:3], [0.45, -0.35, 0.2], atol=1e-9)
+    assert ("stopScript",) in hw.ur.calls  # close() released the controller
+
+
+@pytest.mark.parametrize("target, bound", [((0.45, -0.35, 0.0), "z_min=0.0200"), ((0.9, -0.35, 0.2), "x_max=0.8000"),
+                                           ((0.45, 0.1, 0.2), "y_max=0.0000")])
+def test_ur5_refuses_targets_outside_workspace_before_anything_moves(hw, target, bound):
+    with robot.UR5Robot(hw.cfg) as r:
+        writes_before = list(hw.modbus[0].writes)
+        with pytest.raises(robot.WorkspaceError, match=bound):
+            r.move([*target, *DOWN, 0.0])
+        assert moves(hw.ur) == [] and hw.modbus[0].writes == writes_before
+        hw.cfg.max_move = 0.1  # a far but in-box target is refused too
+        with pytest.raises(robot.WorkspaceError, match="--max-move"):
+            r.move([0.7, -0.7, 0.3, *DOWN, 1.0])
+        assert moves(hw.ur) == []
+
+
+def test_ur5_refuses_beyond_reach_and_requires_a_workspace(hw):
+    hw.cfg.workspace_lo, hw.cfg.workspace_hi, hw.cfg.max_move = (-1.0, -1.0, 0.0), (1.0, 1.0, 1.0), 2.0
+    with robot.UR5Robot(hw.cfg) as r:
+        with pytest.raises(robot.WorkspaceError, match="reach"):
+            r.move([0.8, -0.4, 0.3, *DOWN, 1.0])
+    assert moves(hw.ur) == []
+    hw.cfg.workspace_lo = ()
+    with pytest.raises(ValueError, match="--workspace-lo"):
+        robot.UR5Robot(hw.cfg)
+    hw.cfg.workspace_lo, hw.cfg.speed = (-1.0, -1.0, 0.0), 0.5
+    with pytest.raises(ValueError, match="--max-speed"):
+        robot.UR5Robot(hw.cfg)
+
+
+def test_failed_moveL_raises_naming_protective_stop_and_script_state(hw):
+    with robot.UR5Robot(hw.cfg) as r:
+        hw.ur.moveL_result, hw.ur.protective = False, True
+        with pytest.raises(robot.MoveFailedError, match="returned False.*PROTECTIVE STOP"):
+            r.move([0.45, -0.35, 0.2, *DOWN, 1.0])
+        hw.ur.protective, hw.ur.program_running = False, False
+        with pytest.raises(robot.MoveFailedError, match="control script is not running"):
+            r.move([0.45, -0.35, 0.2, *DOWN, 1.0])
+        hw.ur.moveL_result, hw.ur.program_running, hw.ur.reach_target = True, True, False  # motion ended short
+        with pytest.raises(robot.MoveFailedError, match="mm"):
+            r.move([0.45, -0.35, 0.2, *DOWN, 1.0])
+    assert hw.modbus[0].writes == []  # the gripper never ran after a failed arm motion
+
+
+def test_dry_run_logs_commands_and_sends_nothing(hw, caplog):
+    hw.cfg.dry_run = True
+    with caplog.at_level(logging.INFO, logger="robot"), robot.UR5Robot(hw.cfg) as r:
+        r.move([0.45, -0.35, 0.2, *DOWN, 0.0])
+        r.home()
+    assert not any(c[0] == "control" for c in hw.ur.calls)  # no control script uploaded at all
+    assert moves(hw.ur) == [] and hw.modbus[0].writes == []
+    text = caplog.text
+    assert "moveL([0.45, -0.35, 0.2, 3.14159, 0.0, 0.0]" in text and "dry-run" in text
+    assert "RG2 close: write registers 0..2 = [200, 0, 1]" in text
+
+
+def test_keyboard_interrupt_during_a_move_calls_stopL_and_reraises(hw):
+    hw.ur.interrupt_at_poll = 2
+    with pytest.raises(KeyboardInterrupt):
+        with robot.UR5Robot(hw.cfg) as r:
+            r.move([0.45, -0.35, 0.2, *DOWN, 1.0])
+    stops = [c for c in hw.ur.calls if c[0] == "stopL"]
+    assert stops and stops[0] == ("stopL", hw.cfg.stop_deceleration)
+    assert hw.ur.calls.index(stops[0]) > hw.ur.calls.index(moves(hw.ur)[0])
+    assert ("stopScript",) in hw.ur.calls  # the context manager still closed the robot
+
+
+def test_rg2_modbus_register_writes_busy_wait_and_timeout(hw):
+    hw.cfg.gripper_force, hw.cfg.gripper_open_width = 15.5, 0.085
+    client = robot.ModbusRegisters.connect("192.168.1.1", 502, 65, 1.0)
+    g = robot.RG2Gripper(client, hw.cfg)
+    assert g.is_open and abs(g.width() - 0.1) < 1e-12  # register 267 = 1000 x 0.1 mm
+    fake = hw.modbus[-1]
+    g.set_open(False)
+    g.set_open(True)
+    assert fake.writes == [(0, [155, 0, 1], 65), (0, [155, 850, 1], 65)]  # 0.1 N, 0.1 mm, grip
+    assert sum(1 for a, _, u in fake.reads if a == 268 and u == 65) >= 6  # polled busy until clear
+    hw.cfg.gripper_timeout, fake.busy_reads = 0.1, 10 ** 6
+    with pytest.raises(robot.GripperError, match="still busy"):
+        g.set_open(False)
+    assert fake.writes[-1] == (2, [8], 65)  # stop command
+    hw.cfg.gripper_force = 41.0
+    with pytest.raises(ValueError, match="gripper-force"):
+        robot.RG2Gripper(client, hw.cfg)
+
+
+def test_realsense_fake_frames_to_obs_dict(hw):
+    with robot.UR5Robot(hw.cfg) as r:
+        obs = r.observe()
+    K, S = 2, 128
+    assert obs["rgb"].shape == (K, S, S, 3) and obs["rgb"].dtype == np.uint8
+    assert obs["depth"].shape == (K, S, S) and obs["pcd"].shape == (K, S, S, 3) and obs["pcd"].dtype == np.float32
+    assert obs["intrinsics"].shape == (K, 3, 3) and obs["extrinsics"].shape == (K, 4, 4)
+    assert obs["gripper_pose"].shape == (7,) and obs["joint_positions"].shape == (6,)
+    np.testing.assert_array_equal(obs["rgb"][0, 5, 5], [195, 60, 60])  # BGR (60, 60, 195) -> RGB
+    np.testing.assert_allclose(obs["extrinsics"], np.stack(CAMERA_POSES), atol=1e-6)
+    # every pixel sees the table plane z = 0: depth scale, alignment intrinsics, crop/resize, extrinsics
+    assert np.abs(obs["pcd"][..., 2]).max() < 3e-3  # 1 mm depth quantisation at ~1 m
+    np.testing.assert_allclose(obs["gripper_pose"], [0.4, -0.4, 0.3, 1, 0, 0, 0], atol=1e-6)
+    waits = [e for e in hw.rs.log if e[0] == "wait_for_frames"]
+    assert all(e[2] == 5000 for e in waits) and len(waits) >= 2 * hw.cfg.warmup_frames  # 5 s timeout, warm-up
+    assert ("enable_stream", ("depth", 1280, 720, "z16", 30)) in hw.rs.log
+    assert ("enable_stream", ("color", 1280, 720, "bgr8", 30)) in hw.rs.log
+
+
+def test_frame_timeout_usb2_missing_library_and_connection_timeout_give_clear_errors(hw, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyrealsense2", make_fake_realsense(fail_frames=True))
+    with pytest.raises(robot.CameraError, match="no frame within 5 s"):
+        robot.RealSenseCameras(hw.cfg)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", make_fake_realsense(usb="2.1"))
+    with pytest.raises(robot.CameraError, match="USB 2.1.*needs USB 3"):
+        robot.RealSenseCameras(hw.cfg)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # not installed
+    with pytest.raises(robot.MissingDependencyError, match="pip install pyrealsense2"):
+        robot.RealSenseCameras(hw.cfg)
+    monkeypatch.setitem(sys.modules, "rtde_receive", None)
+    with pytest.raises(robot.MissingDependencyError, match="pip install ur-rtde"):
+        robot.URArm(hw.cfg)
+    monkeypatch.setitem(sys.modules, "rtde_receive", types.SimpleNamespace(RTDEReceiveInterface=lambda host: time.sleep(5)))
+    hw.cfg.connect_timeout = 0.2
+    with pytest.raises(robot.RobotConnectionError, match="192.168.1.102: no answer within 0.2 s"):
+        robot.URArm(hw.cfg)
+    hw.cfg.calibration = str(Path(hw.cfg.calibration).with_name("missing.json"))
+    with pytest.raises(robot.CalibrationError, match="--calibrate"):
+        robot.UR5Robot(hw.cfg)
+
+
+def test_base_pose_and_tool_quat_map_world_actions_to_the_base_frame(hw):
+    yaw = np.array([0, 0, math.sin(math.pi / 4), math.cos(math.pi / 4)])  # base rotated +90 deg about z in the world
+    hw.cfg.base_pose = (1.0, 0.5, 0.0, *yaw)
+    hw.cfg.tool_quat = (0.0, 0.0, math.sin(math.pi / 4), math.cos(math.pi / 4))
+    hw.cfg.workspace_lo, hw.cfg.workspace_hi, hw.cfg.max_move = (-2.0, -2.0, 0.0), (2.0, 2.0, 1.0), 3.0
+    with robot.UR5Robot(hw.cfg) as r:
+        target = np.array([1.3, 0.9, 0.2])  # world
+        r.move([*target, *DOWN, 1.0])
+        pose = np.array(moves(hw.ur)[0][1])
+        T_wb = robot.pose_to_matrix(np.array(hw.cfg.base_pose))
+        np.testing.assert_allclose(T_wb[:3, :3] @ pose[:3] + T_wb[:3, 3], target, atol=1e-9)
+        R_tool = quat_matrix(hw.cfg.tool_quat)
+        np.testing.assert_allclose(quat_matrix(yaw) @ rodrigues(pose[3:]) @ R_tool.T, quat_matrix(DOWN), atol=1e-9)
+        np.testing.assert_allclose(r.tcp_pose()[:3], target, atol=1e-9)  # read back in the world frame
+        assert robot.rotation_angle_deg(r.tcp_pose()[3:], DOWN) < 1e-6
+
+
+# ----------------------------------------------------------------------------- images and calibration
+def test_crop_resize_keeps_a_3d_point_on_the_same_pixel():
+    """Render a small Gaussian blob where a 3D point projects at 1280x720, crop + resize, and find
+    the blob's centroid: it must be where the updated intrinsics project the point."""
+    T = CAMERA_POSES[0]
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        p_cam = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.6, 1.2)])
+        u, v = (FULL_K @ p_cam)[:2] / p_cam[2]
+        yy, xx = np.mgrid[0:720, 0:1280]
+        blob = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 12.0 ** 2))
+        rgb = np.repeat((255 * blob).astype(np.uint8)[..., None], 3, axis=2)
+        depth = np.full((720, 1280), 1.0, np.float32)
+        depth[:, :640] = 2.0  # a depth edge at x = 640: nearest keeps it sharp
+        rgb_s, depth_s, K_s = robot.crop_resize(rgb, depth, FULL_K, 128)
+        w = rgb_s[..., 0].astype(np.float64)
+        w = np.where(w > 0.05 * w.max(), w, 0)
+        yy_s, xx_s = np.mgrid[0:128, 0:128]
+        centroid = np.array([(w * xx_s).sum(), (w * yy_s).sum()]) / w.sum()
+        proj = (K_s.astype(np.float64) @ p_cam)[:2] / p_cam[2]
+        assert np.abs(centroid - proj).max() < 0.1, (centroid, proj)
+        assert set(np.unique(depth_s)) == {1.0, 2.0}  # nearest: no blended depths
+    # and the pcd of a plane seen by the camera, back-projected with the updated intrinsics, is the plane
+    d_full = plane_depth(T, FULL_K).astype(np.float32)
+    _, d_s, K_s = robot.crop_resize(np.zeros((720, 1280, 3), np.uint8), d_full, FULL_K, 128)
+    pcd = robot.backproject(d_s[None], K_s[None].astype(np.float64), T[None])
+    assert np.abs(pcd[..., 2]).max() < 1e-2  # nearest sampling: within half an original pixel
+
+
+class FakeDetector:
+    """pupil-apriltags' Detector: reports tag 0 at the pose the true extrinsics imply (with noise)
+    and a distractor tag 7; tells the camera apart by the image's grey level."""
+
+    def __init__(self, T_base_tag, gray_levels, noise=0.0005, seed=0):
+        self.T_base_tag, self.gray_levels, self.rng, self.noise = T_base_tag, gray_levels, np.random.default_rng(seed), noise
+        self.params = []
+
+    def detect(self, gray, estimate_tag_pose, camera_params, tag_size):
+        assert gray.dtype == np.uint8 and gray.ndim == 2 and estimate_tag_pose
+        self.params.append((camera_params, tag_size))
+        level = int(gray[0, 0])
+        k = int(np.argmin([abs(level - g) for g in self.gray_levels]))
+        T_cam_tag = np.linalg.inv(CAMERA_POSES[k]) @ self.T_base_tag
+        small = robot.axis_angle_to_quat(self.rng.normal(scale=self.noise, size=3))
+        R = T_cam_tag[:3, :3] @ quat_matrix(small)
+        t = T_cam_tag[:3, 3] + self.rng.normal(scale=self.noise, size=3)
+        return [types.SimpleNamespace(tag_id=7, pose_R=np.eye(3), pose_t=np.ones((3, 1))),
+                types.SimpleNamespace(tag_id=0, pose_R=R, pose_t=t.reshape(3, 1))]
+
+
+def test_calibration_recovers_known_camera_poses_from_synthetic_detections(hw, monkeypatch, tmp_path):
+    gray_levels = (60, 120)
+    T_base_tag = robot.pose_to_matrix(np.array([0.5, -0.3, 0.0, *robot.axis_angle_to_quat([0, 0, 0.4])]))
+    detector = FakeDetector(T_base_tag, [round(0.299 * (255 - g) + 0.587 * g + 0.114 * g) for g in gray_levels])
+    monkeypatch.setitem(sys.modules, "pupil_apriltags", types.SimpleNamespace(Detector=lambda families: detector))
+    out = tmp_path / "calib" / "extrinsics.json"
+    hw.cfg.calibrate, hw.cfg.calibration, hw.cfg.calib_frames = True, str(out), 8
+    hw.cfg.tag_pose = tuple(robot.matrix_to_pose(T_base_tag))
+    result = robot.run_calibration(hw.cfg)
+    Ts = robot.load_calibration(out, robot.REAL_CAMERAS)
+    for k in range(2):
+        assert np.linalg.norm(Ts[k, :3, 3] - CAMERA_POSES[k][:3, 3]) < 2e-3  # metres (tag 0.5 mm + lever arm noise)
+        R_err = Ts[k, :3, :3].T @ CAMERA_POSES[k][:3, :3]
+        assert math.degrees(math.acos(min(1.0, (np.trace(R_err) - 1) / 2))) < 0.1
+        assert result["cameras"][robot.REAL_CAMERAS[k]]["detections"] == 8  # the distractor tag was ignored
+    # the full-resolution intrinsics and the tag size went to the detector
+    assert detector.params[0] == ((FULL_K[0, 0], FULL_K[1, 1], FULL_K[0, 2], FULL_K[1, 2]), hw.cfg.tag_size)
+    assert not list(out.parent.glob(".*.tmp"))  # atomic write left no temporary file
+    detector.T_base_tag = None
+    monkeypatch.setattr(detector, "detect", lambda *a, **k: [])
+    with pytest.raises(robot.CalibrationError, match="did not see tag36h11 id 0"):
+        robot.run_calibration(hw.cfg)

@@ -330,10 +330,9 @@ def backproject(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarra
     fx, fy = intrinsics[:, 0, 0, None, None], intrinsics[:, 1, 1, None, None]  # (K,1,1)
     cx, cy = intrinsics[:, 0, 2, None, None], intrinsics[:, 1, 2, None, None]
     z = depth.astype(np.float64)  # (K,H,W)
-    cam = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1)  # (K,H,W,3) camera frame
-    R, t = extrinsics[:, None, :3, :3], extrinsics[:, None, None, :3, 3]  # (K,1,3,3), (K,1,1,3)
-    world = np.einsum("khij,khwj->khwi", R, cam) + t  # (K,H,W,3)
-    return world.astype(np.float32)
+    cam = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1).reshape(K, H * W, 3)  # (K,HW,3) camera frame
+    world = cam @ extrinsics[:, :3, :3].transpose(0, 2, 1) + extrinsics[:, None, :3, 3]  # (K,HW,3)
+    return world.reshape(K, H, W, 3).astype(np.float32)  # (K,H,W,3)
 
 
 def preprocess_views(rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
@@ -656,7 +655,7 @@ class URArm:
                                       f"{budget:.1f} s: stopped the arm ({self.diagnose()})")
             if on_tick is not None and time.monotonic() >= next_tick:
                 on_tick()
-                next_tick += tick_period
+                next_tick = max(next_tick + tick_period, time.monotonic())  # late: skip, never burst
             time.sleep(0.005)
         reached = self.tcp_pose()
         err_mm = 1000 * float(np.linalg.norm(reached[:3] - pose_base[:3]))
@@ -1183,7 +1182,8 @@ def record(cfg: RobotConfig) -> dict[str, Any]:
                 keys, failure = keyframe_ticks(env.ticks) if ok else ([], rollout.failure or "not_solved")
                 if failure is None:
                     meta = {"format": demos.EPISODE_FORMAT, "task": cfg.task, "variation": v, "episode": n, "seed": seed,
-                            "attempt": attempt, "discarded": why, **settings, "code_version": demos.code_version(),
+                            "attempt": attempt, "discarded": why, "image_size": [S, S], "cameras": cams, "dense": True,
+                            "code_version": demos.code_version(),  # no "depth" flag: it would overwrite the depth array
                             "source": f"robot.py --backend {cfg.backend} --record", "record_hz": cfg.record_hz}
                     demos.save_episode(path, episode_from_ticks(env.ticks, keys, rollout.info, meta))
                     saved.append(str(path))

@@ -546,3 +546,144 @@ def test_calibration_recovers_known_camera_poses_from_synthetic_detections(hw, m
     monkeypatch.setattr(detector, "detect", lambda *a, **k: [])
     with pytest.raises(robot.CalibrationError, match="did not see tag36h11 id 0"):
         robot.run_calibration(hw.cfg)
+
+
+# ----------------------------------------------------------------------------- sim backend
+class HoverPolicy:
+    """A dummy policy: small moves around the current gripper pose, gripper open."""
+
+    def __init__(self, offsets):
+        self.offsets, self.seen = offsets, []
+
+    def reset(self, instruction):
+        self.instruction, self.t = instruction, 0
+
+    def act(self, obs):
+        self.seen.append({k: np.shape(v) for k, v in obs.items()})
+        self.t += 1
+        return np.concatenate([obs["gripper_pose"][:3] + self.offsets[self.t - 1], obs["gripper_pose"][3:], [1.0]])
+
+
+def test_sim_backend_real_camera_layout_matches_sim_native_render(tmp_path):
+    """K=2 side cameras rendered at 1280x720, centre-cropped and resized to 128 like the real
+    cameras, give the intrinsics and (to a fraction of a mm) the point cloud that sim.py renders
+    natively at 128x128."""
+    import sim
+    cfg = robot.RobotConfig(backend="sim", instruction="press the red button, then the blue one")
+    with robot.SimRobot(cfg) as r:
+        assert r.variation == {"buttons": ["red", "blue"]}  # parsed from the instruction
+        obs = r.observe()
+        env = sim.make("push_buttons", image_size=128, cameras=robot.REAL_CAMERAS)
+        native, _ = env.reset(seed=0, options={"variation": r.variation})
+        env.close()
+    assert obs["rgb"].shape == (2, 128, 128, 3) and obs["pcd"].shape == (2, 128, 128, 3)
+    np.testing.assert_allclose(obs["intrinsics"], native["intrinsics"], atol=1e-4)
+    np.testing.assert_allclose(obs["extrinsics"], native["extrinsics"], atol=1e-6)
+    err = np.linalg.norm(obs["pcd"] - native["pcd"], axis=-1)
+    assert np.median(err) < 1e-3  # metres; nearest-sampled depth vs the native render
+    assert np.abs(obs["rgb"].astype(int) - native["rgb"]).mean() < 4  # bilinear downsampling vs native
+
+
+def test_sim_backend_end_to_end_policy_loop_logs_steps_saves_frames_and_refuses_unsafe_targets(tmp_path):
+    cfg = robot.RobotConfig(backend="sim", instruction="push the red button", out=str(tmp_path))
+    policy = HoverPolicy([np.array([0.0, 0.0, -0.05]), np.array([0.05, 0.0, 0.0]), np.array([0.0, 0.05, 0.0])])
+    with robot.SimRobot(cfg) as r:
+        summary = robot.run_policy(r, policy, cfg.instruction, 3, tmp_path)
+        assert summary["steps"] == 3 and summary["success"] is False and summary["failure"] is None
+        assert policy.instruction == "push the red button" and policy.seen[0]["rgb"] == (2, 128, 128, 3)
+        steps = [json.loads(line) for line in (tmp_path / "steps.jsonl").read_text().splitlines()]
+        assert [s["step"] for s in steps] == [0, 1, 2, 3] and all("action" in s for s in steps[:3])
+        np.testing.assert_allclose(steps[1]["gripper_pose"][:3],  # the arm went where it was sent
+                                   np.array(steps[0]["action"][:3]), atol=5e-3)
+        from PIL import Image
+        for s in steps:
+            assert Image.open(tmp_path / s["frame"]).size == (2 * 128, 2 * 128)  # K views, rgb over depth
+        assert json.loads((tmp_path / "summary.json").read_text())["steps"] == 3
+        # unsafe target: refused before env.step (the episode's step counter does not move)
+        n = r.info["step"]
+        with pytest.raises(robot.WorkspaceError, match="z_min"):
+            r.move([0.5, 0.0, -0.1, *DOWN, 1.0])
+        cfg.dry_run = True
+        assert r.move([0.4, 0.0, 0.3, *DOWN, 1.0]) == {"dry_run": True}
+        assert r.info["step"] == n
+
+
+def test_record_on_sim_writes_a_loadable_episode_whose_keyframes_are_the_experts_macro_steps(tmp_path):
+    """--record: demos.py's expert through the robot, 10 Hz stream, demos.keyframes, demos.py's
+    episode format. The keyframes found must be the expert's own macro-steps, the stored targets
+    the poses it reached, and replaying them in a fresh env must succeed."""
+    import demos
+    import sim
+    argv = ["--backend", "sim", "--record", "--episodes", "1", "--variations", "5", "--cameras", "sim",
+            "--image-size", "32", "--out", str(tmp_path)]
+    summary = robot.main(argv)
+    assert summary["saved"] == 1, summary
+    ep = demos.load_episode(demos.episode_path(tmp_path, "push_buttons", 5, 0))
+    T = ep["n_steps"]
+    assert ep["rgb"].shape == (T, 3, 32, 32, 3) and ep["pcd"].shape == (T, 3, 32, 32, 3) and ep["action"].shape == (T, 8)
+    assert ep["depth"].shape == (T, 3, 32, 32) and demos.is_demo_seed(ep["seed"]) and ep["record_hz"] == 10.0
+    assert len(ep["dense_step_end"]) == T and ep["dense_step_end"][-1] == len(ep["dense_gripper_open"]) - 1
+    env = sim.make("push_buttons", image_size=32, cameras=sim.CAMERAS)
+    expert = demos.run_expert(env, "push_buttons", ep["seed"], 5)  # the same episode without the robot layer
+    assert T == len(expert.actions)
+    commanded = np.stack(expert.actions)
+    np.testing.assert_array_equal(ep["action"][:, 7], commanded[:, 7])
+    assert np.abs(ep["action"][:, :3] - commanded[:, :3]).max() < 5e-3  # reached vs commanded, metres
+    np.testing.assert_array_equal(ep["rgb"][0], expert.observations[0]["rgb"])
+    obs, info = env.reset(seed=int(ep["seed"]), options={"variation": 5})
+    for a in ep["action"]:
+        obs, reward, terminated, truncated, info = env.step(a)
+    assert info["success"]
+    env.close()
+    item = demos.EpisodeDataset(tmp_path, "push_buttons")[0]  # what train.py --data reads
+    assert int(item["step_mask"].sum()) == T
+    assert robot.main(argv)["saved"] == 0  # resume: the complete episode is kept
+
+
+def check_finetune_loop_with_train_py(tmp_path):
+    """NOT collected by pytest (no test_ prefix) until train.py lands; wire it up as a test then.
+
+    The paper's real-robot loop on the sim backend: pretrain a tiny model in simulation, record
+    demonstrations through robot.py --record in the same camera layout, finetune with
+    train.py --init-from --data, and run the finetuned checkpoint through robot.py."""
+    def run(*args):
+        subprocess.run([sys.executable, *args], cwd=REPO, check=True, timeout=600)
+    sim_model, data, tuned = tmp_path / "sim_model", tmp_path / "real_push_buttons", tmp_path / "tuned"
+    run("train.py", "--task", "push_buttons", "--preset", "tiny", "--out", str(sim_model))
+    cams = json.loads((sim_model / "config.json").read_text())["cameras"]
+    size = json.loads((sim_model / "config.json").read_text())["image_size"]
+    assert cams == list(robot.REAL_CAMERAS)  # the tiny preset already uses the real layout's K=2 cameras
+    run("robot.py", "--backend", "sim", "--record", "--episodes", "2", "--image-size", str(size), "--out", str(data))
+    run("train.py", "--init-from", str(sim_model), "--data", str(data), "--preset", "tiny", "--out", str(tuned))
+    out = tmp_path / "rollout"
+    run("robot.py", "--backend", "sim", "--checkpoint", str(tuned), "--image-size", str(size),
+        "--instruction", "press the red button, then the blue one", "--out", str(out))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] >= 1 and (out / "frames" / "step_000.png").exists()
+
+
+def test_record_on_ur5_fakes_samples_10hz_and_keyframes_the_real_stream(hw, monkeypatch, tmp_path):
+    """--record on the ur5 backend (fakes): the expert reads the operator's scene line, every
+    move is sampled at 10 Hz with an observation per tick, demos.keyframes picks the macro-steps."""
+    import demos
+    hw.ur.polls_per_move = 50  # each fake moveL lasts ~0.25 s: a few 10 Hz ticks per macro-step
+    buttons = [{"colour": c, "pos": [0.45 + 0.1 * i, -0.35, 0.03], "radius": 0.02, "travel": 0.012, "depression": 0.0}
+               for i, c in enumerate(["red", "blue", "green"])]
+    scene = tmp_path / "scenes.jsonl"
+    scene.write_text(json.dumps({"variation": 0, "privileged": {"buttons": buttons, "targets": ["blue"], "pressed": []}}) + "\n")
+    answers = iter(["", "y"])  # Enter once the objects are placed; "y": the task was solved
+    monkeypatch.setattr("builtins.input", lambda prompt="": next(answers))
+    cfg = hw.cfg
+    cfg.record, cfg.scene, cfg.out = True, str(scene), str(tmp_path / "data")
+    summary = robot.record(cfg)
+    assert summary["saved"] == 1, summary
+    ep = demos.load_episode(demos.episode_path(tmp_path / "data", "push_buttons", 0, 0))
+    assert ep["n_steps"] == 2 and ep["rgb"].shape == (2, 2, 128, 128, 3)  # above the blue button, press
+    blue = np.array(buttons[1]["pos"])
+    np.testing.assert_allclose(ep["action"][:, :2], [blue[:2], blue[:2]], atol=1e-6)
+    np.testing.assert_array_equal(ep["action"][:, 7], [0.0, 0.0])  # the press is made with the gripper closed
+    n_dense = len(ep["dense_gripper_open"])
+    assert n_dense >= 6 and ep["dense_step_end"].tolist()[-1] == n_dense - 1  # several 10 Hz ticks per move
+    sent = [np.array(c[1][:3]) for c in moves(hw.ur)]
+    np.testing.assert_allclose(sent[-2:], ep["action"][:, :3], atol=1e-6)  # what was sent is what was stored
+    assert hw.modbus[0].writes[-1] == (0, [200, 0, 1], 65)  # the gripper closed before the press

@@ -296,6 +296,7 @@ class Env:
         self.finger_geoms = (m.geom("finger_left").id, m.geom("finger_right").id)
         self.weld_ids = {b: m.equality(f"grasp_{b}").id for b in task.graspables}
         self.cam_ids = [m.camera(c).id for c in self.cameras]
+        self._clear_bodies = [m.body(b).id for b in ("link3", "link4", "link5", "link6", "hand")]
         self.arm_lo = np.array([r[0] for r in JOINT_RANGE])
         self.arm_hi = np.array([r[1] for r in JOINT_RANGE])
         # Rendering: one GL context, one MjrContext, colour + depth read in one pass per camera.
@@ -455,26 +456,46 @@ class Env:
         mujoco.mj_kinematics(self.model, self.ik_data)
         return self.ik_data.site_xpos[self.tcp_site].copy(), mat_to_quat(self.ik_data.site_xmat[self.tcp_site])
 
+    def path_clear(self, q0: np.ndarray, q1: np.ndarray, n: int = 8) -> bool:
+        """The straight joint-space path q0 -> q1 keeps the elbow, wrists and hand above the table
+        and the TCP at most 1 cm into it (the only collision check of our "planner")."""
+        for s in np.linspace(0, 1, n + 1)[1:]:
+            p, _ = self._tcp_fk(q0 + s * (q1 - q0))
+            if p[2] < -0.01 or self.ik_data.xpos[self._clear_bodies, 2].min() < 0.03:
+                return False
+        return True
+
     def solve_ik(self, pos: np.ndarray, quat_wxyz: np.ndarray, q_init: np.ndarray,
-                 restarts: int = IK_RESTARTS, iters: int = 60) -> np.ndarray | None:
+                 restarts: int = IK_RESTARTS, iters: int = 80, check_path: bool = True) -> np.ndarray | None:
         """Damped least squares on the TCP site from q_init, then up to `restarts` random seeds drawn
-        from the env rng (appendix C: the planner is retried up to 10 times)."""
-        m, d = self.model, self.ik_data
+        from the env rng (appendix C: the planner is retried up to 10 times). A seed is abandoned
+        when its error stops decreasing; a solution whose path from q_init dips into the table
+        (path_clear) is rejected like a failed plan."""
+        d = self.ik_data
         d.qpos[:] = self.data.qpos
+        A, x = np.zeros((6, 6)), np.zeros(6)
         for attempt in range(restarts + 1):
             q = q_init.copy() if attempt == 0 else self.rng.uniform(self.arm_lo, self.arm_hi)
-            lam = 0.05
+            best, since_best = np.inf, 0
             for _ in range(iters):
                 p, quat = self._tcp_fk(q)
-                e_pos, e_rot = pos - p, rotation_error(quat_wxyz, quat)
-                if np.linalg.norm(e_pos) < IK_TOL_POS and np.linalg.norm(e_rot) < IK_TOL_ROT:
-                    return q
-                axes = d.xaxis[:6]  # (6,3) world axes of the 6 arm joints
-                anchors = d.xanchor[:6]  # (6,3)
-                jac = np.concatenate([np.cross(axes, p - anchors).T, axes.T])  # (6,6) [J_pos; J_rot]
-                err = np.concatenate([e_pos, e_rot])
-                dq = jac.T @ np.linalg.solve(jac @ jac.T + lam ** 2 * np.eye(6), err)
-                q = np.clip(q + np.clip(dq, -0.5, 0.5), self.arm_lo, self.arm_hi)
+                err = np.concatenate([pos - p, rotation_error(quat_wxyz, quat)])  # (6,) [position; rotation]
+                e_pos, e_rot = math.sqrt(err[:3] @ err[:3]), math.sqrt(err[3:] @ err[3:])
+                if e_pos < IK_TOL_POS and e_rot < IK_TOL_ROT:
+                    if not check_path or self.path_clear(q_init, q):
+                        return q
+                    break
+                total = e_pos + 0.1 * e_rot
+                best, since_best = (total, 0) if total < 0.99 * best else (best, since_best + 1)
+                if since_best > 8:
+                    break  # stalled (unreachable from this seed)
+                axes, r = d.xaxis[:6], p - d.xanchor[:6]  # (6,3) world joint axes, anchor -> TCP
+                cross = axes[:, [1, 2, 0]] * r[:, [2, 0, 1]] - axes[:, [2, 0, 1]] * r[:, [1, 2, 0]]  # (6,3)
+                jac = np.concatenate([cross.T, axes.T])  # (6,6) [J_pos; J_rot]
+                A[:] = jac @ jac.T + 0.05 ** 2 * np.eye(6)
+                mujoco.mju_cholFactor(A, 0.0)
+                mujoco.mju_cholSolve(x, A, err)
+                q = np.clip(q + np.clip(jac.T @ x, -0.5, 0.5), self.arm_lo, self.arm_hi)
         return None
 
     # --- macro-step execution (move arm, then gripper) -------------------------------------
@@ -491,7 +512,7 @@ class Env:
         quat = xyzw_to_wxyz(a[3:7] / qn)
         if np.any(pos < WORKSPACE[0]) or np.any(pos > WORKSPACE[1]):
             return "unreachable"
-        q_goal = self.solve_ik(pos, quat, self.data.qpos[:6].copy())
+        q_goal = self.solve_ik(pos, quat, self.data.ctrl[:6].copy())
         if q_goal is None:
             return "ik_failed"
         # Joint-space minimum-jerk path, simulated tick by tick (the arm can push objects).
@@ -564,7 +585,7 @@ def _home_q(env: Env) -> np.ndarray:
     """Joint configuration with the TCP at HOME_TCP pointing down (elbow up), solved once."""
     if "q" not in _HOME_Q_CACHE:
         seed = np.array([0.0, -1.3, 1.6, -1.87, -1.57, 0.0])
-        q = env.solve_ik(HOME_TCP, xyzw_to_wxyz(DOWN_QUAT), seed, restarts=0, iters=200)
+        q = env.solve_ik(HOME_TCP, xyzw_to_wxyz(DOWN_QUAT), seed, restarts=0, iters=200, check_path=False)
         if q is None:
             raise RuntimeError("home pose IK did not converge")
         _HOME_Q_CACHE["q"] = q

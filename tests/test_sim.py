@@ -1,0 +1,399 @@
+"""Tests for sim.py: kinematics, cameras, macro-step execution, task success/failure, variations.
+
+Budget: about 90 s of CPU for the whole file. The random-action check runs a reduced number of
+episodes unless HIVEFORMER_FULL=1 (then 100 per task).
+"""
+import math
+import os
+
+import mujoco
+import numpy as np
+import pytest
+
+import sim
+
+FULL = os.environ.get("HIVEFORMER_FULL") == "1"
+
+
+@pytest.fixture(scope="module")
+def tower_env():
+    env = sim.make("tower", image_size=64, record_dense=True)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def buttons_env():
+    env = sim.make("push_buttons", image_size=32)
+    yield env
+    env.close()
+
+
+def down(yaw: float = 0.0) -> np.ndarray:
+    """xyzw quaternion of the gripper pointing down, rotated by yaw about world z."""
+    c, s = math.cos(yaw / 2), math.sin(yaw / 2)
+    # yaw (wxyz: c, 0, 0, s) * DOWN (wxyz: 0, 1, 0, 0) = (0, c, s, 0)
+    return np.array([c, s, 0.0, 0.0])
+
+
+def quat_angle_deg(q1_xyzw, q2_xyzw) -> float:
+    dot = abs(float(np.dot(q1_xyzw, q2_xyzw)) / (np.linalg.norm(q1_xyzw) * np.linalg.norm(q2_xyzw)))
+    return math.degrees(2 * math.acos(min(1.0, dot)))
+
+
+# --- kinematics ----------------------------------------------------------------------------
+def dh_forward(q):
+    """Independent UR5 DH forward kinematics (REFERENCE.md sec. 4), mounted rotated by pi about z,
+    plus the 0.125 m flange -> TCP offset along the tool z axis."""
+    d = [0.089159, 0, 0, 0.10915, 0.09465, 0.0823]
+    a = [0, -0.425, -0.39225, 0, 0, 0]
+    alpha = [math.pi / 2, 0, 0, math.pi / 2, -math.pi / 2, 0]
+    T = np.diag([-1.0, -1.0, 1.0, 1.0])  # Rz(pi)
+    for i in range(6):
+        ct, st, ca, sa = math.cos(q[i]), math.sin(q[i]), math.cos(alpha[i]), math.sin(alpha[i])
+        T = T @ np.array([[ct, -st * ca, st * sa, a[i] * ct],
+                          [st, ct * ca, -ct * sa, a[i] * st],
+                          [0, sa, ca, d[i]],
+                          [0, 0, 0, 1]])
+    return T @ np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.125], [0, 0, 0, 1.0]])
+
+
+def test_forward_kinematics_matches_independent_dh(tower_env):
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.uniform(-math.pi, math.pi, 6)
+        pos, quat = tower_env._tcp_fk(q)
+        T = dh_forward(q)
+        assert np.allclose(pos, T[:3, 3], atol=1e-9)
+        assert np.allclose(sim.quat_to_mat(quat), T[:3, :3], atol=1e-9)
+
+
+# --- determinism -------------------------------------------------------------------------------
+def test_same_seed_variation_actions_give_bit_identical_observations():
+    actions = [[0.5, 0.1, 0.2, *down(0.3), 0.0], [0.45, -0.1, 0.05, *down(-0.5), 1.0]]
+    runs = []
+    for _ in range(2):
+        env = sim.make("push_buttons", image_size=48)
+        obs = [env.reset(seed=7, options={"variation": 5})[0]]
+        obs += [env.step(a)[0] for a in actions]
+        runs.append(obs)
+        env.close()
+    for o1, o2 in zip(*runs):
+        for k in o1:
+            assert np.array_equal(o1[k], o2[k]), k
+    env = sim.make("push_buttons", image_size=48)
+    other = env.reset(seed=8, options={"variation": 5})[0]
+    env.close()
+    assert not np.array_equal(other["rgb"], runs[0][0]["rgb"])
+
+
+# --- cameras -----------------------------------------------------------------------------------
+def test_pcd_contains_known_geom_point_at_its_projected_pixel():
+    env = sim.make("tower", image_size=256)
+    obs, _ = env.reset(seed=3, options={"variation": 0})
+    checked = 0
+    for b in env.privileged()["blocks"]:
+        top = b["pos"] + [0, 0, b["size"] / 2]  # centre of the cube's top face (world)
+        for k in range(2):  # shoulder cameras see the top faces
+            T = obs["extrinsics"][k].astype(np.float64)
+            p_cam = T[:3, :3].T @ (top - T[:3, 3])  # world -> camera (OpenCV)
+            uvw = obs["intrinsics"][k].astype(np.float64) @ p_cam
+            u, v = int(round(uvw[0] / uvw[2])), int(round(uvw[1] / uvw[2]))
+            assert 0 <= u < 256 and 0 <= v < 256
+            assert np.linalg.norm(obs["pcd"][k, v, u] - top) < 0.005
+            assert abs(obs["depth"][k, v, u] - p_cam[2]) < 0.005  # planar depth in metres
+            checked += 1
+    assert checked == 6
+    # the wrist camera looks at the table: its points lie on the table plane z = 0 away from objects
+    z = obs["pcd"][2, 100:160, 100:160, 2]
+    assert np.median(np.abs(z)) < 0.003
+    env.close()
+
+
+def test_image_size_tuple_and_limits():
+    env = sim.make("reach_target", image_size=(24, 40), cameras=("wrist", "left_shoulder"))
+    obs, _ = env.reset(seed=0)
+    assert obs["rgb"].shape == (2, 24, 40, 3) and obs["pcd"].shape == (2, 24, 40, 3)
+    assert obs["rgb"].dtype == np.uint8 and obs["depth"].dtype == np.float32
+    env.close()
+    with pytest.raises(ValueError, match="721"):
+        sim.make("reach_target", image_size=(721, 100))
+    with pytest.raises(ValueError, match="top"):
+        sim.make("reach_target", cameras=("top",))
+
+
+# --- macro-steps -------------------------------------------------------------------------------
+def test_reachable_macro_step_reaches_pose_within_5mm_3deg(tower_env):
+    tower_env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for i in range(6):
+        pos = rng.uniform([0.3, -0.3, 0.12], [0.7, 0.3, 0.45])
+        q = down(rng.uniform(-2, 2))
+        if i % 2:  # tilted 20 degrees and given unnormalised
+            tilt = np.array([math.sin(0.17), 0, 0, math.cos(0.17)])
+            q = 3.0 * sim.wxyz_to_xyzw(sim.quat_mul(sim.xyzw_to_wxyz(q), sim.xyzw_to_wxyz(tilt)))
+        obs, _, term, _, info = tower_env.step([*pos, *q, 1.0])
+        assert info["failure"] is None and not term
+        assert np.linalg.norm(obs["gripper_pose"][:3] - pos) < 0.005
+        assert quat_angle_deg(obs["gripper_pose"][3:], q) < 3.0
+        dense = info["dense"]
+        assert np.abs(dense["joint_velocities"][-1]).max() < 0.1  # at rest: an RLBench keyframe
+        assert np.allclose(dense["joint_positions"][-1], obs["joint_positions"], atol=1e-3)
+
+
+def test_dense_record_includes_gripper_phase_with_arm_still(tower_env):
+    tower_env.reset(seed=2)
+    _, _, _, _, info = tower_env.step([0.5, 0.0, 0.2, *down(), 0.0])
+    d = info["dense"]
+    n = len(d["gripper_open"])
+    assert d["joint_velocities"].shape == (n, 6) and d["gripper_pose"].shape == (n, 7)
+    change = int(np.flatnonzero(np.diff(d["gripper_open"]))[0]) + 1
+    assert d["gripper_open"][0] == 1 and d["gripper_open"][-1] == 0
+    assert np.abs(d["joint_velocities"][change:]).max() < 0.1  # holds still while the gripper closes
+    assert np.abs(d["joint_velocities"][: change - 3]).max() > 0.5  # it did move before
+
+
+def test_invalid_unreachable_and_ik_failed_actions_end_cleanly(tower_env):
+    for action, failure in [([np.nan, 0, 0.2, *down(), 1], "invalid_action"),
+                            ([0.5, 0, 0.2, np.inf, 0, 0, 1, 1], "invalid_action"),
+                            ([0.5, 0, 0.2, 0, 0, 0, 0, 1], "invalid_action"),
+                            ([0.5, 0, 0.2, 1], "invalid_action"),
+                            ([2.0, 0, 0.2, *down(), 1], "unreachable"),
+                            ([0.5, 0, -0.2, *down(), 1], "unreachable"),
+                            ([0.84, 0.54, 0.01, 0, 0, 0, 1, 1], "ik_failed")]:  # far corner, pointing up
+        tower_env.reset(seed=0)
+        obs, reward, term, trunc, info = tower_env.step(action)
+        assert info["failure"] == failure and term and reward == 0 and not info["success"]
+        assert obs["rgb"].shape[0] == 3
+        with pytest.raises(RuntimeError, match="reset"):
+            tower_env.step([0.5, 0, 0.2, *down(), 1])
+
+
+def test_grasp_rule_welds_cube_between_fingers_until_open(tower_env):
+    tower_env.reset(seed=4, options={"variation": {"blocks": ["red"]}})
+    cube = next(b for b in tower_env.privileged()["blocks"] if b["colour"] == "red")
+    R = sim.quat_to_mat(sim.xyzw_to_wxyz(cube["quat"]))
+    yaw = (math.atan2(R[1, 0], R[0, 0]) + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    p = cube["pos"]
+    for a in ([p[0], p[1], 0.15, *down(yaw), 1], [p[0], p[1], p[2], *down(yaw), 1], [p[0], p[1], p[2], *down(yaw), 0],
+              [p[0], p[1], 0.25, *down(yaw), 0]):
+        tower_env.step(a)
+    priv = tower_env.privileged()
+    lifted = next(b for b in priv["blocks"] if b["colour"] == "red")
+    assert priv["held"] is not None and lifted["pos"][2] > 0.2
+    tower_env.step([0.5, 0.1, 0.2, *down(), 1])  # opening releases it
+    assert tower_env.privileged()["held"] is None
+    assert next(b for b in tower_env.privileged()["blocks"] if b["colour"] == "red")["pos"][2] < 0.1
+
+
+def test_closing_on_nothing_grasps_nothing(tower_env):
+    tower_env.reset(seed=4)
+    tower_env.step([0.5, 0.0, 0.3, *down(), 0])
+    assert tower_env.privileged()["held"] is None
+
+
+# --- task success / failure conditions ------------------------------------------------------
+def test_reach_target_success_only_at_the_target():
+    env = sim.make("reach_target", image_size=32)
+    env.reset(seed=5)
+    priv = env.privileged()
+    _, r, term, _, _ = env.step([*priv["distractors"][0]["pos"], *down(), 1])
+    assert r == 0 and not term
+    _, r, term, _, info = env.step([*(priv["target"]["pos"] + [0, 0.02, 0]), *down(), 1])  # within 3 cm
+    assert r == 1 and term and info["success"]
+    env.close()
+
+
+def press(env, i):
+    """Set button i's cap 5 mm down for one tick, then release it (a press, without the arm)."""
+    adr = env.task_state["adr"][i]
+    env.data.qpos[adr] = -0.005
+    env.task.on_tick(env)
+    env.data.qpos[adr] = 0.0
+    env.task.on_tick(env)
+
+
+def test_push_buttons_success_needs_exact_order(buttons_env):
+    env = buttons_env
+    spec = {"buttons": ["maroon", "azure"]}
+    env.reset(seed=1, options={"variation": spec})
+    colours = env.task_state["colours"]
+    other = next(i for i, c in enumerate(colours) if c not in spec["buttons"])
+    assert not env.task.success(env)
+    press(env, colours.index("maroon"))
+    assert not env.task.success(env) and env.task.failure(env) is None
+    press(env, colours.index("azure"))
+    assert env.task.success(env)
+    env.reset(seed=1, options={"variation": spec})
+    press(env, colours.index("azure"))
+    assert env.task.failure(env) == "wrong_order" and not env.task.success(env)
+    env.reset(seed=1, options={"variation": spec})
+    press(env, other)
+    assert env.task.failure(env) == "wrong_button"
+    env.reset(seed=1, options={"variation": spec})
+    for i in (colours.index("maroon"), colours.index("maroon")):  # the same button twice
+        press(env, i)
+    assert env.task.failure(env) == "wrong_order"
+
+
+def scripted_press_actions(button):
+    x, y, top = button["pos"]
+    return [[x, y, 0.1, *down(), 0], [x, y, top + 0.015 - 0.008, *down(), 0], [x, y, 0.1, *down(), 0]]
+
+
+def test_scripted_presses_in_order_succeed_through_step(buttons_env):
+    env = buttons_env
+    env.reset(seed=2, options={"variation": {"buttons": ["red", "lime", "blue"]}})
+    priv = env.privileged()
+    actions = [a for c in priv["targets"] for a in scripted_press_actions(
+        next(b for b in priv["buttons"] if b["colour"] == c))]
+    for i, a in enumerate(actions):
+        _, r, term, trunc, info = env.step(a)
+        if term:
+            break
+    assert r == 1 and info["success"] and info["failure"] is None and i == len(actions) - 2
+    assert env.privileged()["pressed"] == ["red", "lime", "blue"]
+    # buttons spring back and look the same after a press: cap back at rest, colours unchanged
+    i = env.task_state["colours"].index("red")
+    rgba = env.model.geom(f"button{i}_cap").rgba.copy()
+    assert abs(env.data.qpos[env.task_state["adr"][i]]) < 2e-4
+    assert np.array_equal(env.model.geom(f"button{i}_cap").rgba, rgba)
+
+
+def test_push_button_single():
+    env = sim.make("push_button", image_size=32)
+    env.reset(seed=0)
+    b = env.privileged()["buttons"][0]
+    assert not env.task.success(env)
+    for a in scripted_press_actions(b)[:2]:
+        _, r, term, _, _ = env.step(a)
+    assert r == 1 and term
+    env.close()
+
+
+def place_stack(env, colours_bottom_to_top, target_xy):
+    """Put the cubes of these colours stacked on target_xy; others stay where they are."""
+    for level, c in enumerate(colours_bottom_to_top):
+        i = env.task_state["colours"].index(c)
+        env.set_free_pose(f"block{i}", [*target_xy, sim.CUBE_SIZE * (level + 0.5)])
+    env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+
+
+def test_tower_success_only_for_the_right_stack(tower_env):
+    env = tower_env
+    spec = {"blocks": ["red", "blue", "green"]}
+    env.reset(seed=3, options={"variation": spec})
+    target = env.privileged()["target"]["pos"][:2]
+    assert not env.task.success(env)
+    place_stack(env, ["red", "blue", "green"], target)
+    assert env.task.success(env)
+    place_stack(env, ["blue", "red", "green"], target)  # wrong order
+    assert not env.task.success(env)
+    place_stack(env, ["red", "blue", "green"], target + [0.15, 0])  # right order, off the target
+    assert not env.task.success(env)
+    env.reset(seed=3, options={"variation": {"blocks": ["red", "blue"]}})
+    target = env.privileged()["target"]["pos"][:2]
+    extra = next(c for c in env.task_state["colours"] if c not in ("red", "blue"))
+    place_stack(env, ["red", "blue"], target)
+    assert env.task.success(env)
+    place_stack(env, ["red", "blue", extra], target)  # another cube on top
+    assert not env.task.success(env)
+    place_stack(env, ["red", "blue"], target)
+    env.set_free_pose("block%d" % env.task_state["colours"].index(extra), [*(target + [0.2, 0.2]), 0.025])
+    mujoco.mj_forward(env.model, env.data)
+    env._held = "block0"  # a held cube never counts
+    assert not env.task.success(env)
+    env._held = None
+    assert env.task.success(env)
+
+
+@pytest.mark.slow
+def test_random_actions_essentially_never_succeed():
+    """Random macro-steps over the object area (gripper down with a random yaw, or a random
+    quaternion one time in four; random open/close) until the episode ends. 5 episodes per task
+    in CI, 100 with HIVEFORMER_FULL=1 (then the rate must stay <= 3 %)."""
+    n = 100 if FULL else 5
+    rng = np.random.default_rng(0)
+    for name in ("reach_target", "push_button", "push_buttons", "tower"):
+        env = sim.make(name, image_size=16, render_depth=False)
+        ids = sim.variation_ids(name, "train")
+        wins = 0
+        for ep in range(n):
+            env.reset(seed=ep, options={"variation": ids[(7 * ep) % len(ids)]})  # all lengths
+            while True:
+                quat = down(rng.uniform(-3, 3)) if rng.random() < 0.75 else rng.normal(size=4)
+                pos = rng.uniform([0.25, -0.4, 0.0], [0.75, 0.4, 0.4])
+                _, r, term, trunc, _ = env.step([*pos, *quat, float(rng.random() < 0.5)])
+                if term or trunc:
+                    wins += r > 0
+                    break
+        env.close()
+        print(f"random actions on {name}: {wins}/{n} successes ({100 * wins / n:.1f} %)")
+        assert wins <= max(1, 0.03 * n)
+
+
+# --- variations, instructions, registry ---------------------------------------------------
+@pytest.mark.parametrize("task, key", [("push_buttons", "buttons"), ("tower", "blocks")])
+def test_variation_split_is_disjoint_and_covers_all_lengths(task, key):
+    train = [tuple(sim.variation_spec(task, v)[key]) for v in sim.variation_ids(task, "train")]
+    test = [tuple(sim.variation_spec(task, v)[key]) for v in sim.variation_ids(task, "test")]
+    assert len(train) == len(set(train)) == 100 and len(test) == len(set(test)) == 100
+    assert not set(train) & set(test)
+    assert {len(s) for s in train} == {len(s) for s in test} == {1, 2, 3}
+    assert sim.TASKS[task].n_variations >= 200
+    assert sim.variation_ids(task, "all") == list(range(200))
+    env_spec = sim.TASKS[task].resolve_variation({key: list(test[0])})
+    assert env_spec == (100, {key: list(test[0])})
+
+
+@pytest.mark.parametrize("task, key", [("push_buttons", "buttons"), ("tower", "blocks")])
+def test_instructions_templates_and_corrupted_synonyms(task, key):
+    spec = {key: ["azure", "maroon", "olive"]}
+    synth = sim.instructions(task, spec)
+    corr = sim.instructions(task, spec, kind="corrupted")
+    assert len(synth) >= 3 and len(corr) == len(synth)
+    assert all("azure" in s and "maroon" in s for s in synth)
+    assert all("light blue" in s and "dark red" in s and "azure" not in s for s in corr)
+    all_train = " | ".join(s for v in sim.variation_ids(task, "train")
+                           for s in sim.instructions(task, sim.variation_spec(task, v)))
+    for synonym in sim.SYNONYMS.values():
+        assert synonym not in all_train
+    assert set(sim.SYNONYMS) == set(sim.PALETTE) and len(set(sim.SYNONYMS.values())) == 20
+    assert "blocks" in sim.instructions("tower", {"blocks": ["red", "blue", "green"]})[0]
+
+
+def test_spec_errors_name_the_bad_value():
+    with pytest.raises(ValueError, match="chartreuse"):
+        sim.instructions("push_buttons", {"buttons": ["red", "chartreuse"]})
+    with pytest.raises(ValueError, match="distinct"):
+        sim.instructions("tower", {"blocks": ["red", "red"]})
+    with pytest.raises(ValueError, match="1 to 3"):
+        sim.instructions("tower", {"blocks": ["red", "blue", "green", "lime"]})
+    with pytest.raises(ValueError, match="blocks"):
+        sim.instructions("tower", {"buttons": ["red"]})
+    with pytest.raises(ValueError, match="200"):
+        sim.variation_spec("tower", 200)
+    with pytest.raises(ValueError, match="single variation"):
+        sim.instructions("reach_target", {"buttons": ["red"]})
+    with pytest.raises(ValueError, match="no_such_task"):
+        sim.make("no_such_task")
+    with pytest.raises(ValueError, match="valid"):
+        sim.variation_ids("tower", "valid")
+    assert sim.variation_ids("reach_target", "test") == [0]
+
+
+def test_registry_categories_and_task_sets():
+    for name, task in sim.TASKS.items():
+        assert task.name == name and task.category in sim.CATEGORIES and task.max_steps > 0
+    assert sim.TASKS["tower"].category == "long_term" and sim.TASKS["tower"].max_steps > 10
+    assert sim.TASKS["push_buttons"].category == "planning"
+    assert sim.TASK_SETS["multivariation"] == ["push_buttons", "tower"]
+    missing = [t for t in sim.TASK_SET_DEFINITIONS["10tasks"] if t not in sim.TASKS]
+    if missing:
+        with pytest.raises(KeyError, match=missing[0]):
+            sim.TASK_SETS["10tasks"]
+    else:
+        assert sim.TASK_SETS["10tasks"] == sim.TASK_SET_DEFINITIONS["10tasks"]
+    with pytest.raises(KeyError, match="unknown task set"):
+        sim.TASK_SETS["nope"]

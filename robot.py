@@ -1014,7 +1014,8 @@ def save_frame(path: Path, obs: dict[str, np.ndarray]) -> None:
 def run_policy(robot: Robot, policy: Policy, instruction: str, max_steps: int, out_dir: str | Path | None = None
                ) -> dict[str, Any]:
     """One episode: home, then observe -> act -> move for at most max_steps macro-steps (stops
-    earlier when the sim reports the episode over). Every step is logged (steps.jsonl) and every
+    earlier when the sim reports the episode over, or when a target is refused as unsafe: failure
+    "refused: ..."; hardware errors propagate). Every step is logged (steps.jsonl) and every
     observation saved as frames/step_XXX.png under out_dir. Returns the summary (summary.json)."""
     out = Path(out_dir) if out_dir is not None else None
     records: list[dict[str, Any]] = []
@@ -1035,7 +1036,11 @@ def run_policy(robot: Robot, policy: Policy, instruction: str, max_steps: int, o
         if not done:
             action = np.asarray(policy.act(obs), dtype=np.float64).reshape(-1)
             rec["action"] = action.round(5).tolist()
-            info = robot.move(action)
+            try:
+                info = robot.move(action)
+            except WorkspaceError as e:  # an unsafe prediction ends the episode; the arm stays where it is
+                log.error("step %d refused: %s", t, e)
+                info = {"failure": f"refused: {e}", "terminated": True, "success": False}
             rec.update({k: info[k] for k in ("reward", "success", "failure", "dry_run") if k in info})
             log.info("step %d: action %s -> %s", t, rec["action"], {k: rec[k] for k in ("success", "failure") if k in rec})
         records.append(rec)

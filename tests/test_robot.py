@@ -606,6 +606,9 @@ def test_sim_backend_end_to_end_policy_loop_logs_steps_saves_frames_and_refuses_
         cfg.dry_run = True
         assert r.move([0.4, 0.0, 0.3, *DOWN, 1.0]) == {"dry_run": True}
         assert r.info["step"] == n
+        cfg.dry_run = False  # a policy predicting an unsafe target: the episode ends, refused, nothing sent
+        summary = robot.run_policy(r, HoverPolicy([np.array([0.0, 0.0, -1.0])]), cfg.instruction, 3, tmp_path / "bad")
+        assert summary["steps"] == 1 and summary["failure"].startswith("refused: target z=") and r.info["step"] == 0
 
 
 def test_record_on_sim_writes_a_loadable_episode_whose_keyframes_are_the_experts_macro_steps(tmp_path):
@@ -641,22 +644,28 @@ def test_record_on_sim_writes_a_loadable_episode_whose_keyframes_are_the_experts
 
 
 def check_finetune_loop_with_train_py(tmp_path):
-    """NOT collected by pytest (no test_ prefix) until train.py lands; wire it up as a test then.
+    """NOT collected by pytest (no test_ prefix): the lead wires it up once train.py is in.
 
-    The paper's real-robot loop on the sim backend: pretrain a tiny model in simulation, record
-    demonstrations through robot.py --record in the same camera layout, finetune with
-    train.py --init-from --data, and run the finetuned checkpoint through robot.py."""
+    The paper's real-robot loop (Sec. 5.4, Table 6), on the sim backend in the real camera layout
+    (K=2 side cameras): record "simulation" demos with robot.py --record, pretrain a tiny model on
+    them, record "real" demos of other variations, finetune with train.py --init-from --data, and
+    run the finetuned checkpoint through robot.py."""
+    import sim
+
     def run(*args):
         subprocess.run([sys.executable, *args], cwd=REPO, check=True, timeout=600)
-    sim_model, data, tuned = tmp_path / "sim_model", tmp_path / "real_push_buttons", tmp_path / "tuned"
-    run("train.py", "--task", "push_buttons", "--preset", "tiny", "--out", str(sim_model))
-    cams = json.loads((sim_model / "config.json").read_text())["cameras"]
-    size = json.loads((sim_model / "config.json").read_text())["image_size"]
-    assert cams == list(robot.REAL_CAMERAS)  # the tiny preset already uses the real layout's K=2 cameras
-    run("robot.py", "--backend", "sim", "--record", "--episodes", "2", "--image-size", str(size), "--out", str(data))
-    run("train.py", "--init-from", str(sim_model), "--data", str(data), "--preset", "tiny", "--out", str(tuned))
-    out = tmp_path / "rollout"
-    run("robot.py", "--backend", "sim", "--checkpoint", str(tuned), "--image-size", str(size),
+    ids = [str(v) for v in sim.variation_ids("push_buttons", "train")]
+    sim_data, real_data = tmp_path / "sim_push_buttons", tmp_path / "real_push_buttons"
+    sim_model, tuned, out = tmp_path / "sim_model", tmp_path / "tuned", tmp_path / "rollout"
+    size = "32"  # train.py's tiny preset: 32 px, cameras left_shoulder + right_shoulder
+    run("robot.py", "--backend", "sim", "--record", "--episodes", "4", "--variations", ",".join(ids[:2]),
+        "--image-size", size, "--out", str(sim_data))
+    run("train.py", "--data", str(sim_data), "--preset", "tiny", "--out", str(sim_model))
+    assert json.loads((sim_model / "config.json").read_text())["cameras"] == list(robot.REAL_CAMERAS)
+    run("robot.py", "--backend", "sim", "--record", "--episodes", "2", "--variations", ",".join(ids[2:4]),
+        "--image-size", size, "--out", str(real_data))
+    run("train.py", "--init-from", str(sim_model), "--data", str(real_data), "--preset", "tiny", "--out", str(tuned))
+    run("robot.py", "--backend", "sim", "--checkpoint", str(tuned), "--image-size", size,
         "--instruction", "press the red button, then the blue one", "--out", str(out))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["steps"] >= 1 and (out / "frames" / "step_000.png").exists()

@@ -365,7 +365,7 @@ class Env:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.eq_active[:] = 0
-        self._held, self._gripper_cmd = None, 1.0
+        self._held, self._gripper_cmd, self._dense = None, 1.0, None
         d.qpos[:6] = d.ctrl[:6] = self.home_q
         d.qpos[6:8] = d.ctrl[6:8] = FINGER_TRAVEL
         self.task_state = {}
@@ -411,7 +411,8 @@ class Env:
 
     def _info(self, success: bool, failure: str | None) -> dict:
         info = {"instructions": self.task.instructions(self.spec), "success": bool(success), "failure": failure,
-                "variation": {"id": self.variation_id, "spec": self.spec}, "step": self._steps}
+                "variation": {"id": self.variation_id, "spec": {k: list(v) for k, v in self.spec.items()}},
+                "step": self._steps}
         if self.record_dense and self._dense is not None:
             info["dense"] = {k: np.asarray(v, np.float32) for k, v in self._dense.items()}
         return info
@@ -423,6 +424,8 @@ class Env:
         rgb = np.empty((K, H, W, 3), np.uint8)
         depth = np.empty((K, H, W), np.float32)
         extr = np.zeros((K, 4, 4), np.float64)
+        if self._gl is None:
+            raise RuntimeError("env is closed")
         self._gl.make_current()
         self._cam.fixedcamid = self.cam_ids[0]
         mujoco.mjv_updateScene(m, d, self._vopt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)

@@ -39,7 +39,11 @@ Additions to the contract (documented here)
       it changes at the first tick of the gripper phase, while the arm holds still.
     * sim.PALETTE, sim.SYNONYMS, sim.CATEGORIES, sim.HOME_TCP, env.task_state (per-episode task state).
     * Failures: "invalid_action", "unreachable", "ik_failed", "wrong_button", "wrong_order",
-      "object_off_table".
+      "object_off_table". Failures end the episode (terminated=True, reward 0).
+    * TASK_SETS holds only sets whose tasks all exist ("multivariation", "all"; "10tasks" once its
+      ten tasks are in TASKS); TASK_SETS["10tasks"] before that raises a KeyError naming the missing
+      tasks. TASK_SET_DEFINITIONS lists every set's names.
+    * env.solve_ik / env.path_clear / env.held / env.tcp_pose() for experts and robot.py.
 
 Deviations from the paper
     * MuJoCo instead of CoppeliaSim/PyRep/RLBench; all geometry is primitive (boxes, capsules,
@@ -618,17 +622,32 @@ def _other_colours(rng: np.random.Generator, exclude: Sequence[str], n: int) -> 
 
 
 class Task(abc.ABC):
-    """Base class. A task is a stateless description; per-episode state lives in env.task_state.
+    """Base class. A task object is a stateless description shared by all envs; per-episode state
+    lives in env.task_state (a dict reset to {} before Task.reset).
 
-    To add a task, subclass and set name / category / max_steps (/ graspables: free bodies the
-    gripper may weld), then implement:
-      xml()                      MJCF worldbody fragment built from primitives (names must be unique)
-      reset(env, rng, spec)      randomise placement / colours for this seed (write model/data)
-      success(env) -> bool       goal test on the physics state, called after every macro-step
-      privileged(env) -> dict    ground truth a scripted expert needs
-      templates(colours)         instruction strings (colour words are substituted for "corrupted")
-    optionally on_tick(env) (every physics step; set env.task_state["failure"] to end the episode)
-    and failure(env) (after each macro-step). Single-variation tasks keep the default variations.
+    To add a task: subclass, set name / category (one of CATEGORIES) / max_steps (macro-steps) /
+    graspables (bodies with a free joint named like the body, which the grasp rule may weld), and
+    implement
+      xml()                    MJCF <worldbody> fragment from primitives, using OBJ_BITS (collides)
+                               or VISUAL; unique names; geoms named so reset() can colour them
+      reset(env, rng, spec)    per-seed placement/colours via env.model.body(..).pos (static bodies),
+                               env.set_free_pose (free bodies), env.set_colour; use rng only
+      success(env) -> bool     goal test on the physics state, after every macro-step
+      privileged(env) -> dict  the ground truth a scripted expert needs (document it in the docstring)
+      templates(colours)       >= 3 instruction strings for the spec's colours ([] if none)
+    and optionally extra_xml() (top-level MJCF: contact excludes, tendons), on_tick(env) (every
+    physics step; set env.task_state["failure"] = "..." to end the episode there) and failure(env)
+    (after every macro-step). Register the instance in TASKS. Example:
+
+        class PickAndLift(Task):
+            name, category, max_steps, graspables = "pick_and_lift", "rotation_invariant", 6, ("cube",)
+            def xml(self): return f'<body name="cube"><joint name="cube" type="free"/><geom name="cube" type="box" size=".025 .025 .025" {OBJ_BITS}/></body>'
+            def reset(self, env, rng, spec): env.set_free_pose("cube", [*_sample_xy(rng, 1, 0)[0], .025]); env.set_colour(["cube"], "red")
+            def success(self, env): return env.held == "cube" and env.body_pose("cube")[0][2] > 0.2
+            def privileged(self, env): return {"cube": {"pos": env.body_pose("cube")[0], "size": .05}}
+            def templates(self, colours): return ["pick up the red cube", "lift the red block", "grasp the red cube and lift it"]
+
+    Multi-variation colour tasks derive from ColourSequenceTask (variations, split, spec parsing).
     """
     name: str = ""
     category: str = ""

@@ -57,6 +57,7 @@ import os
 import re
 import sys
 import threading
+from collections import Counter
 import time
 import typing
 from abc import ABC, abstractmethod
@@ -209,20 +210,6 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     return q / n
 
 
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of xyzw quaternions (apply b first, then a)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
-
-
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    return np.array([-q[0], -q[1], -q[2], q[3]])
-
-
 def quat_to_axis_angle(q: np.ndarray) -> np.ndarray:
     """xyzw quaternion -> rotation vector (axis * angle, angle in [0, pi]), as UR's moveL expects.
 
@@ -318,7 +305,7 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, size
     K[1, 2] = (K[1, 2] + 0.5) * s - 0.5
     if side != size:
         rgb = np.asarray(Image.fromarray(np.ascontiguousarray(rgb)).resize((size, size), Image.BILINEAR))
-        depth = np.asarray(Image.fromarray(np.ascontiguousarray(depth, dtype=np.float32), mode="F")
+        depth = np.asarray(Image.fromarray(np.ascontiguousarray(depth, dtype=np.float32))
                            .resize((size, size), Image.NEAREST))
     return rgb, depth.astype(np.float32), K.astype(np.float32)  # (S,S,3), (S,S), (3,3)
 
@@ -391,7 +378,10 @@ class Policy(Protocol):
 def load_policy(run_dir: str) -> Policy:
     """A trained checkpoint as a Policy (evaluate.py owns the checkpoint format)."""
     import evaluate  # lazy: torch and the model are only needed when a checkpoint is run
-    return evaluate.load_policy(run_dir)
+    policy = evaluate.load_policy(run_dir)
+    if not isinstance(policy, Policy):
+        raise TypeError(f"evaluate.load_policy({run_dir!r}) returned {type(policy).__name__}, not a robot.Policy")
+    return policy
 
 
 class ReplayPolicy:
@@ -516,14 +506,12 @@ class SimRobot(Robot):
         lo = cfg.workspace_lo or sim.WORKSPACE[0]
         hi = cfg.workspace_hi or sim.WORKSPACE[1]
         super().__init__(cfg, lo, hi)
-        if cfg.cameras == "real":
-            self.cameras = REAL_CAMERAS
-            self.env = sim.make(cfg.task, image_size=REAL_RESOLUTION, cameras=REAL_CAMERAS, record_dense=True)
-        elif cfg.cameras == "sim":
-            self.cameras = tuple(sim.CAMERAS)
-            self.env = sim.make(cfg.task, image_size=cfg.image_size, cameras=sim.CAMERAS, record_dense=True)
-        else:
+        if cfg.cameras not in ("real", "sim"):
             raise ValueError(f"--cameras {cfg.cameras!r}: expected 'real' or 'sim'")
+        real = cfg.cameras == "real"
+        self.cameras = REAL_CAMERAS if real else tuple(sim.CAMERAS)
+        self.env = sim.make(cfg.task, image_size=REAL_RESOLUTION if real else cfg.image_size, cameras=self.cameras,
+                            record_dense=True)
         self.seed, self.variation = cfg.seed, parse_variation(cfg.task, cfg.variation, cfg.instruction)
         self.info: dict[str, Any] = {}
         self.reset(self.seed, self.variation)
@@ -569,9 +557,7 @@ class SimRobot(Robot):
         log.info("stop (sim: env.step is synchronous, nothing is in motion)")
 
     def close(self) -> None:
-        close = getattr(self.env, "close", None)
-        if close is not None:
-            close()
+        self.env.close()
 
 
 def dense_ticks_from_sim(dense: dict[str, np.ndarray], dt: float, hz: float, end_obs: dict[str, np.ndarray]) -> list[dict]:
@@ -694,21 +680,17 @@ class Gripper(ABC):
 
 
 class ModbusRegisters:
-    """Holding-register reads and writes on one Modbus unit, across pymodbus versions (the unit
-    keyword is `device_id` from 3.10, `slave` in 3.0-3.9, `unit` in 2.x)."""
+    """Holding-register reads and writes on one Modbus unit, across pymodbus 3 versions (the unit
+    keyword is `device_id` from 3.10, `slave` before)."""
 
     def __init__(self, client: Any, unit: int):
         self.client, self.unit = client, unit
         params = inspect.signature(client.write_registers).parameters
-        self.unit_kw = next((k for k in ("device_id", "slave", "unit") if k in params), "slave")
+        self.unit_kw = "device_id" if "device_id" in params else "slave"
 
     @classmethod
     def connect(cls, host: str, port: int, unit: int, timeout: float) -> "ModbusRegisters":
-        try:
-            from pymodbus.client import ModbusTcpClient  # pymodbus >= 3
-        except ImportError:
-            ModbusTcpClient = _require("pymodbus.client.sync", "pymodbus").ModbusTcpClient  # pymodbus 2.x
-        client = ModbusTcpClient(host, port=port, timeout=timeout)
+        client = _require("pymodbus.client", "pymodbus").ModbusTcpClient(host, port=port, timeout=timeout)
         if not client.connect():
             raise RobotConnectionError(f"OnRobot Compute Box at {host}:{port} does not answer over Modbus TCP "
                                        f"(powered on? Ethernet cable? its address set to {host}?)")
@@ -765,9 +747,6 @@ class RG2Gripper(Gripper):
 
     def width(self) -> float:
         return self.regs.read(self.REG_ACTUAL_WIDTH)[0] * 1e-4
-
-    def grip_detected(self) -> bool:
-        return bool(self.regs.read(self.REG_STATUS)[0] & 2)
 
     def close(self) -> None:
         self.regs.close()
@@ -1112,8 +1091,8 @@ def keyframe_ticks(ticks: list[dict]) -> tuple[list[int], str | None]:
     """demos.keyframes on the dense stream -> the ticks whose observations start the macro-steps.
 
     Real robot: every tick has an observation, the keyframes are used as found. Sim: observations
-    exist only at macro-step ends, so each keyframe is snapped to the end of its macro-step; the
-    episode is kept only when every macro-step then has exactly one keyframe."""
+    exist only at macro-step ends, so each keyframe is snapped to the end of its macro-step (several
+    in one step collapse); the episode is kept only when every macro-step holds a keyframe."""
     import demos
     g = np.array([t["gripper_open"] for t in ticks], dtype=np.float64)  # (N,)
     v = np.stack([np.asarray(t["joint_velocities"], dtype=np.float64) for t in ticks])  # (N,6)
@@ -1137,7 +1116,7 @@ def episode_from_ticks(ticks: list[dict], keys: list[int], info: dict, meta: dic
              for a, b in zip(starts, keys)]  # per macro-step: (n_ticks, ...) each
     rollout = demos.Rollout(observations=[ticks[i]["obs"] for i in starts], actions=actions, info=info, dense=dense,
                             initial_obs=ticks[0]["obs"])
-    return demos.episode_from_rollout(rollout, meta, depth=True)
+    return demos.episode_from_rollout(rollout, meta)
 
 
 def record(cfg: RobotConfig) -> dict[str, Any]:
@@ -1166,7 +1145,7 @@ def record(cfg: RobotConfig) -> dict[str, Any]:
         jobs = [(vids[e % len(vids)], None) for e in range(cfg.episodes)]
     out, S = Path(cfg.out), cfg.image_size
     cams = list(REAL_CAMERAS if cfg.backend == "ur5" or cfg.cameras == "real" else sim.CAMERAS)
-    settings = {"image_size": [S, S], "cameras": cams, "depth": True, "dense": True}
+    settings = {"image_size": [S, S], "cameras": cams, "dense": True}  # as demos.generate's metadata.json
     saved, discarded, counters = [], [], {}
     with make_robot(cfg) as robot:
         robot.recording = True
@@ -1187,8 +1166,7 @@ def record(cfg: RobotConfig) -> dict[str, Any]:
                 keys, failure = keyframe_ticks(env.ticks) if ok else ([], rollout.failure or "not_solved")
                 if failure is None:
                     meta = {"format": demos.EPISODE_FORMAT, "task": cfg.task, "variation": v, "episode": n, "seed": seed,
-                            "attempt": attempt, "discarded": why, "image_size": [S, S], "cameras": cams, "dense": True,
-                            "code_version": demos.code_version(),  # no "depth" flag: it would overwrite the depth array
+                            "attempt": attempt, "discarded": why, **settings, "code_version": demos.code_version(),
                             "source": f"robot.py --backend {cfg.backend} --record", "record_hz": cfg.record_hz}
                     demos.save_episode(path, episode_from_ticks(env.ticks, keys, rollout.info, meta))
                     saved.append(str(path))
@@ -1199,7 +1177,6 @@ def record(cfg: RobotConfig) -> dict[str, Any]:
             discarded += why
     if saved or any(out.glob(f"{cfg.task}/*/episode_*.npz")):
         demos.write_metadata(out, cfg.task, settings)
-    from collections import Counter
     return {"saved": len(saved), "discarded": dict(Counter(discarded)), "dataset": str(out / cfg.task)}
 
 
@@ -1255,24 +1232,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if cfg.record:
         summary = record(cfg)
     else:
-        if cfg.replay:
+        if cfg.backend == "ur5" and not cfg.instruction:
+            raise ValueError("--instruction is required on the ur5 backend")
+        if cfg.replay:  # the sim replays the recorded scene: its seed, variation and instruction
             import demos
-            policy: Policy = ReplayPolicy(demos.load_episode(cfg.replay)["action"])
+            ep = demos.load_episode(cfg.replay)
+            policy: Policy = ReplayPolicy(ep["action"])
+            cfg.max_steps = cfg.max_steps or len(ep["action"])
+            cfg.instruction = cfg.instruction or ep["instructions"][0]
+            if cfg.backend == "sim":
+                cfg.seed, cfg.variation = int(ep["seed"]), json.dumps(ep["variation_spec"])
         elif cfg.checkpoint:
             policy = load_policy(cfg.checkpoint)
+            cfg.image_size = int(getattr(policy, "image_size", cfg.image_size))  # what the checkpoint was trained on
         else:
             raise ValueError("give --checkpoint RUN_DIR (a trained policy) or --replay EPISODE.npz")
+        import sim
+        max_steps = cfg.max_steps or int(sim.TASKS[cfg.task].max_steps)
         with make_robot(cfg) as robot:
-            instruction = cfg.instruction
-            if not instruction and isinstance(robot, SimRobot):
-                instruction = robot.info["instructions"][0]
-            if not instruction:
-                raise ValueError("--instruction is required on the ur5 backend")
-            if cfg.max_steps:
-                max_steps = cfg.max_steps
-            else:
-                import sim
-                max_steps = int(sim.TASKS[cfg.task].max_steps)
+            instruction = cfg.instruction or robot.info["instructions"][0]  # sim: the variation's first one
             summary = run_policy(robot, policy, instruction, max_steps, cfg.out)
     print(json.dumps(summary))
     return summary

@@ -320,7 +320,7 @@ DOWN = [1.0, 0.0, 0.0, 0.0]
 # ----------------------------------------------------------------------------- ur5 backend
 def test_ur5_moveL_sends_axis_angle_pose_with_speed_limits_then_gripper(hw):
     with robot.UR5Robot(hw.cfg) as r:
-        q = robot.quat_mul(np.array(DOWN), np.array([0, 0, math.sin(0.3), math.cos(0.3)]))  # down, yawed 0.6 rad
+        q = robot.matrix_to_quat(quat_matrix(DOWN) @ quat_matrix([0, 0, math.sin(0.3), math.cos(0.3)]))  # down, yawed
         r.move([0.45, -0.35, 0.2, *q, 0.0])
         (_, pose, speed, acc, asynchronous), = moves(hw.ur)
         np.testing.assert_allclose(pose[:3], [0.45, -0.35, 0.2])
@@ -641,6 +641,10 @@ def test_record_on_sim_writes_a_loadable_episode_whose_keyframes_are_the_experts
     item = demos.EpisodeDataset(tmp_path, "push_buttons")[0]  # what train.py --data reads
     assert int(item["step_mask"].sum()) == T
     assert robot.main(argv)["saved"] == 0  # resume: the complete episode is kept
+    path = demos.episode_path(tmp_path, "push_buttons", 5, 0)  # the CLI policy loop: --replay the recording
+    summary = robot.main(["--backend", "sim", "--replay", str(path), "--cameras", "sim", "--image-size", "32",
+                          "--out", str(tmp_path / "replay")])
+    assert summary["success"] is True and summary["steps"] == T
 
 
 def check_finetune_loop_with_train_py(tmp_path):

@@ -26,13 +26,13 @@ ground-truth button positions. This module is that workflow:
 Commands:
     python robot.py --backend sim --checkpoint runs/X --instruction "press the red button, then the blue one"
     python robot.py --backend sim --record --episodes 100 --out data/sim_real_layout_push_buttons
-    python robot.py --backend ur5 --workspace-lo -0.4 -0.8 0.0 --workspace-hi 0.4 -0.3 0.4 \
-        --calibrate --tag-pose 0.0 -0.5 0.0 0 0 0 1 --tag-size 0.08
+    python robot.py --backend ur5 --calibrate --tag-pose 0.5 -0.3 0.0 0 0 0 1 --tag-size 0.08
     python robot.py --backend ur5 --workspace-lo ... --workspace-hi ... --checkpoint runs/X \
         --instruction "push the red button, then push the blue button" [--dry-run]
     python robot.py --backend ur5 ... --record --scene scenes.jsonl --out data/real_push_buttons
 
-Frames: on the ur5 backend every pose (actions, gripper_pose, extrinsics, pcd) is expressed in the
+Frames: sim.py's world frame is the UR base frame and its DOWN_QUAT is UR's tool-down, so the
+defaults need no conversion. On the ur5 backend every pose (actions, gripper_pose, extrinsics, pcd) is expressed in the
 policy's world frame, T_world_base = --base-pose (identity by default: world = robot base), and
 the policy's gripper orientation maps to the UR TCP orientation through --tool-quat
 (q_tcp = q_policy * q_tool). Cameras follow OpenCV (x right, y down, z forward).
@@ -40,8 +40,12 @@ the policy's gripper orientation maps to the UR TCP orientation through --tool-q
 Deviations from the paper:
 - The resize maps pixel centres exactly: cx' = (cx - x0 + 0.5) * s - 0.5 (the usual "scale cx"
   is off by half a pixel); colour distortion of the RealSense is ignored (it is near zero).
-- On the sim backend observations exist only at macro-step ends, so a recorded episode whose
-  keyframes (found on the 10 Hz stream) fall inside a macro-step is discarded and counted.
+- On the sim backend observations exist only at macro-step ends, so each keyframe found on the
+  10 Hz stream is snapped to the end of its macro-step; an episode in which a macro-step holds no
+  keyframe is discarded and counted (keyframes_mismatch). The real robot has an observation at
+  every tick and uses the keyframes as found.
+- The operator gives the ground-truth object positions of each real episode (--scene) and
+  confirms its success; the paper does not say how its script obtained them.
 - Pixels without depth (RealSense returns 0) back-project to the camera centre, unmasked.
 """
 from __future__ import annotations

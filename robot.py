@@ -314,18 +314,6 @@ def crop_resize(rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, size
     return rgb, depth.astype(np.float32), K.astype(np.float32)  # (S,S,3), (S,S), (3,3)
 
 
-def backproject(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
-    """depth (K,H,W) m, intrinsics (K,3,3), camera-to-world extrinsics (K,4,4) -> pcd (K,H,W,3) world."""
-    K, H, W = depth.shape
-    v, u = np.meshgrid(np.arange(H, dtype=np.float64), np.arange(W, dtype=np.float64), indexing="ij")  # (H,W)
-    fx, fy = intrinsics[:, 0, 0, None, None], intrinsics[:, 1, 1, None, None]  # (K,1,1)
-    cx, cy = intrinsics[:, 0, 2, None, None], intrinsics[:, 1, 2, None, None]
-    z = depth.astype(np.float64)  # (K,H,W)
-    cam = np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1).reshape(K, H * W, 3)  # (K,HW,3) camera frame
-    world = cam @ extrinsics[:, :3, :3].transpose(0, 2, 1) + extrinsics[:, None, :3, 3]  # (K,HW,3)
-    return world.reshape(K, H, W, 3).astype(np.float32)  # (K,H,W,3)
-
-
 def preprocess_views(rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray,
                      size: int) -> dict[str, np.ndarray]:
     """The real cameras' pipeline, shared by both backends: rgb (K,H,W,3), depth (K,H,W),
@@ -335,7 +323,8 @@ def preprocess_views(rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
            "depth": np.stack([v[1] for v in views]),  # (K,S,S) float32
            "intrinsics": np.stack([v[2] for v in views]),  # (K,3,3)
            "extrinsics": np.asarray(extrinsics, dtype=np.float32)}  # (K,4,4)
-    out["pcd"] = backproject(out["depth"], out["intrinsics"].astype(np.float64), out["extrinsics"].astype(np.float64))
+    import demos  # the project's one back-projection, so a stored pcd is exactly demos.pcd_from_depth's
+    out["pcd"] = demos.pcd_from_depth(out["depth"], out["intrinsics"], out["extrinsics"])  # (K,S,S,3) world
     return out
 
 
@@ -999,7 +988,7 @@ def run_policy(robot: Robot, policy: Policy, instruction: str, max_steps: int, o
     """One episode: home, then observe -> act -> move for at most max_steps macro-steps (stops
     earlier when the sim reports the episode over, or when a target is refused as unsafe: failure
     "refused: ..."; hardware errors propagate). Every step is logged (steps.jsonl) and every
-    observation saved as frames/step_XXX.png under out_dir. Returns the summary (summary.json)."""
+    observation saved as frames/step_000.png, step_001.png, ... under out_dir. Returns the summary (summary.json)."""
     out = Path(out_dir) if out_dir is not None else None
     records: list[dict[str, Any]] = []
     robot.home()

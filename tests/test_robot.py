@@ -499,7 +499,9 @@ def test_crop_resize_keeps_a_3d_point_on_the_same_pixel():
     # and the pcd of a plane seen by the camera, back-projected with the updated intrinsics, is the plane
     d_full = plane_depth(T, FULL_K).astype(np.float32)
     _, d_s, K_s = robot.crop_resize(np.zeros((720, 1280, 3), np.uint8), d_full, FULL_K, 128)
-    pcd = robot.backproject(d_s[None], K_s[None].astype(np.float64), T[None])
+    v, u = np.mgrid[0:128, 0:128].astype(np.float64)  # back-projection written out here, independently
+    cam = np.stack([(u - K_s[0, 2]) / K_s[0, 0] * d_s, (v - K_s[1, 2]) / K_s[1, 1] * d_s, d_s], axis=-1)  # (128,128,3)
+    pcd = cam @ T[:3, :3].T + T[:3, 3]
     assert np.abs(pcd[..., 2]).max() < 1e-2  # nearest sampling: within half an original pixel
 
 

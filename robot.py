@@ -59,7 +59,6 @@ import logging
 import math
 import os
 import re
-import sys
 import threading
 from collections import Counter
 import time
@@ -753,33 +752,40 @@ class RealSenseCameras:
     def __init__(self, cfg: RobotConfig):
         rs = self.rs = _require("pyrealsense2", "pyrealsense2")
         self.cfg, self.names = cfg, tuple(cfg.camera_names)
-        H, W = REAL_RESOLUTION
         devices = {d.get_info(rs.camera_info.serial_number): d for d in rs.context().query_devices()}
         serials = tuple(cfg.camera_serials) or tuple(sorted(devices))[:len(self.names)]
         if len(serials) != len(self.names):
             raise CameraError(f"{len(self.names)} cameras named {self.names} but serials {serials} "
                               f"(connected RealSense devices: {sorted(devices) or 'none'})")
         self.serials, self.pipelines, self.aligns, self.depth_scales = serials, [], [], []
-        for name, serial in zip(self.names, serials):
-            if serial not in devices:
-                raise CameraError(f"camera {name}: RealSense {serial} not connected (connected: {sorted(devices) or 'none'})")
-            usb = devices[serial].get_info(rs.camera_info.usb_type_descriptor)
-            if usb.startswith("2"):
-                raise CameraError(f"camera {name} ({serial}) is on USB {usb}: 1280x720 depth + colour at "
-                                  f"{cfg.camera_fps} fps needs USB 3 (use a USB 3 port and cable)")
-            config = rs.config()
-            config.enable_device(serial)
-            config.enable_stream(rs.stream.depth, W, H, rs.format.z16, cfg.camera_fps)
-            config.enable_stream(rs.stream.color, W, H, rs.format.bgr8, cfg.camera_fps)
-            pipeline = rs.pipeline()
-            profile = pipeline.start(config)
-            self.depth_scales.append(float(profile.get_device().first_depth_sensor().get_depth_scale()))  # m per unit
-            self.pipelines.append(pipeline)
-            self.aligns.append(rs.align(rs.stream.color))
-        for _ in range(cfg.warmup_frames):  # auto-exposure settles
-            for k in range(len(self.names)):
-                self._frames(k)
-        self.intrinsics = np.stack([self._read(k)[2] for k in range(len(self.names))])  # (K,3,3)
+        try:
+            for name, serial in zip(self.names, serials):
+                self._start(name, serial, devices)
+            for _ in range(cfg.warmup_frames):  # auto-exposure settles
+                for k in range(len(self.names)):
+                    self._frames(k)
+        except BaseException:
+            self.close()  # stop the pipelines already started
+            raise
+
+    def _start(self, name: str, serial: str, devices: dict[str, Any]) -> None:
+        rs, cfg = self.rs, self.cfg
+        if serial not in devices:
+            raise CameraError(f"camera {name}: RealSense {serial} not connected (connected: {sorted(devices) or 'none'})")
+        usb = devices[serial].get_info(rs.camera_info.usb_type_descriptor)
+        if usb.startswith("2"):
+            raise CameraError(f"camera {name} ({serial}) is on USB {usb}: 1280x720 depth + colour at "
+                              f"{cfg.camera_fps} fps needs USB 3 (use a USB 3 port and cable)")
+        config = rs.config()
+        config.enable_device(serial)
+        H, W = REAL_RESOLUTION
+        config.enable_stream(rs.stream.depth, W, H, rs.format.z16, cfg.camera_fps)
+        config.enable_stream(rs.stream.color, W, H, rs.format.bgr8, cfg.camera_fps)
+        pipeline = rs.pipeline()
+        profile = pipeline.start(config)
+        self.pipelines.append(pipeline)
+        self.depth_scales.append(float(profile.get_device().first_depth_sensor().get_depth_scale()))  # m per unit
+        self.aligns.append(rs.align(rs.stream.color))
 
     def _frames(self, k: int) -> Any:
         try:

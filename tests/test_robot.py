@@ -436,9 +436,11 @@ def test_realsense_fake_frames_to_obs_dict(hw):
 
 
 def test_frame_timeout_usb2_missing_library_and_connection_timeout_give_clear_errors(hw, monkeypatch):
-    monkeypatch.setitem(sys.modules, "pyrealsense2", make_fake_realsense(fail_frames=True))
+    rs = make_fake_realsense(fail_frames=True)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", rs)
     with pytest.raises(robot.CameraError, match="no frame within 5 s"):
         robot.RealSenseCameras(hw.cfg)
+    assert ("stop", 0) in rs.log and ("stop", 1) in rs.log  # the started pipelines were released
     monkeypatch.setitem(sys.modules, "pyrealsense2", make_fake_realsense(usb="2.1"))
     with pytest.raises(robot.CameraError, match="USB 2.1.*needs USB 3"):
         robot.RealSenseCameras(hw.cfg)

@@ -1231,8 +1231,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if cfg.record:
         summary = record(cfg)
     else:
-        if cfg.backend == "ur5" and not cfg.instruction:
-            raise ValueError("--instruction is required on the ur5 backend")
         if cfg.replay:  # the sim replays the recorded scene: its seed, variation and instruction
             import demos
             ep = demos.load_episode(cfg.replay)
@@ -1246,6 +1244,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             cfg.image_size = int(getattr(policy, "image_size", cfg.image_size))  # what the checkpoint was trained on
         else:
             raise ValueError("give --checkpoint RUN_DIR (a trained policy) or --replay EPISODE.npz")
+        if cfg.backend == "ur5" and not cfg.instruction:
+            raise ValueError("--instruction is required on the ur5 backend")
         import sim
         max_steps = cfg.max_steps or int(sim.TASKS[cfg.task].max_steps)
         with make_robot(cfg) as robot:

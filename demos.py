@@ -1,0 +1,1048 @@
+"""demos.py: scripted macro-step experts, RLBench keyframe discovery, and demonstration datasets.
+
+Hiveformer is trained by behavioural cloning on successful demonstrations (paper Sec. 4.4), each a
+short sequence of macro-steps (Sec. 3: "key turning points in action trajectories where the gripper
+changes its state or velocities of joints are close to zero"). This module
+
+* drives a scripted expert per task of `sim.TASKS`: it reads the privileged simulator state
+  (`env.privileged()`) and emits the task's macro-steps (approach / press / grasp / lift / place)
+  through `env.step`, as RLBench's waypoint demos do (Sec. 5.1: 100 demos per task, 100 training
+  variations for push_buttons and tower);
+* implements RLBench's keyframe rule, `keyframes(gripper_open, joint_velocities)`, which turns a dense
+  recording (a 10 Hz real-robot trajectory, or the sim's per-tick `--dense` recording) into
+  macro-steps (REFERENCE.md section 3);
+* stores one compressed, atomically written `.npz` per episode and loads them back for training
+  (`load_episode`, `EpisodeDataset`).
+
+Commands
+    python demos.py --task push_buttons --variations train --episodes-per-variation 10 --workers 2 --out data/
+    python demos.py --task-set 10tasks --episodes-per-variation 100 --out data/
+    python demos.py --task tower --variations 0,3,7 --verify          # generate, then replay every episode
+    python demos.py --task push_buttons --dense --episodes-per-variation 2  # also store per-tick states
+    python demos.py --expert-table --episodes 100                      # success table of every expert
+
+Dataset layout (`out` = the dataset root, e.g. data/)
+    <out>/<task>/metadata.json                    task, settings, variation specs + instructions, seeds
+    <out>/<task>/<variation id>/episode_<n>.npz   one episode: T macro-steps
+An episode file holds, for t = 1..T, the observation o_t seen before the t-th action and that action
+(the target a_{t+1} of the paper's notation): `rgb` (T,K,H,W,3) uint8, `pcd` (T,K,H,W,3) float32,
+`depth` (T,K,H,W) float32, `gripper_pose` (T,7), `gripper_open` (T,),
+`joint_positions` (T,6), `intrinsics` (T,K,3,3), `extrinsics` (T,K,4,4), `action` (T,8), and a JSON
+member `meta` (task, variation id and spec, seed, instructions, image size, cameras, code version).
+With --dense it also holds `dense_gripper_open` (N,), `dense_joint_velocities` (N,6),
+`dense_gripper_pose` (N,7), `dense_joint_positions` (N,6) and `dense_step_end` (T,): frame 0 is the
+initial state, then one frame per control tick; `dense_step_end[t]` is the last frame of macro-step t.
+
+Seeds. Episode n of variation v is produced from the seed sequence
+    demo_seed(v, n, attempt) = 1_000_000_000 + 1_000_000 * v + 100 * n + attempt,  attempt = 0, 1, ...
+(v < 1000, n < 10_000, attempt < 100): an attempt whose expert fails is discarded, counted, and
+retried with the next attempt. All demo seeds lie in [1e9, 2e9) (`DEMO_SEEDS`); evaluation uses
+seeds below 1e9 (`is_demo_seed` lets evaluate.py assert it). The sequence depends only on (v, n), so
+the dataset is identical for any number of workers and across resumed runs.
+
+Deviations from the paper
+* RLBench's demos come from its waypoint scripts + motion planner; ours from hand-written experts on
+  the MuJoCo analogue tasks of sim.py. Both produce macro-steps directly; `keyframes()` is used for
+  dense recordings (robot.py, `--dense`).
+* keyframes(): RLBench's code reads frames i-2, i-1 with Python's negative indexing, so for i < 2 it
+  compares against the *end* of the episode; we clamp to frame 0 (frames before the start are the
+  start). Gripper values are binarised at 0.5 (RLBench's are already 0/1).
+* Files: the standard .npz format (np.load reads it), written by our own small zip writer only to
+  choose the deflate level (ZLIB_LEVEL) and a sorted member order. Checked: np.savez_compressed does
+  not embed the current time (Python's zipfile stamps entries opened by name 1980-01-01), and neither
+  does ours, so the same seed gives a byte-identical file (tested).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import concurrent.futures
+import dataclasses
+import functools
+import io
+import json
+import math
+import multiprocessing
+import subprocess
+import sys
+import time
+import zipfile
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+try:  # POSIX advisory locks keep two concurrent generate() calls off the same dataset
+    import fcntl
+except ImportError:  # Windows: no lock (a single generator per dataset is then the user's job)
+    fcntl = None
+
+REPO = Path(__file__).resolve().parent
+EPISODE_FORMAT = 1  # bump when the episode file layout changes
+ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed zip timestamp: identical episodes -> identical bytes
+ZLIB_LEVEL = 1  # deflate level: 1 is ~3x faster than 6 on float point clouds for ~5% more bytes
+
+
+def _sim():
+    """The simulator, imported on first use so that keyframes() and the loaders work without
+    MuJoCo (robot.py keyframing a real recording, training from real-robot data)."""
+    import sim
+    return sim
+
+
+# ----------------------------------------------------------------------------------------------
+# Seeds: demos and evaluation never share an episode
+# ----------------------------------------------------------------------------------------------
+DEMO_SEEDS = (1_000_000_000, 2_000_000_000)  # [lo, hi): every demo seed, all tasks and variations
+MAX_ATTEMPTS = 100  # expert attempts per episode before generation gives up
+
+
+def demo_seed(variation: int, n: int, attempt: int = 0) -> int:
+    """Seed of attempt `attempt` of demo episode n of variation id `variation` (module docstring)."""
+    if not (0 <= variation < 1000 and 0 <= n < 10_000 and 0 <= attempt < MAX_ATTEMPTS):
+        raise ValueError(f"demo_seed: need 0 <= variation < 1000, 0 <= n < 10000, 0 <= attempt < "
+                         f"{MAX_ATTEMPTS}; got variation={variation}, n={n}, attempt={attempt}")
+    return DEMO_SEEDS[0] + 1_000_000 * variation + 100 * n + attempt
+
+
+def is_demo_seed(seed: int) -> bool:
+    """True when `seed` may be used by a demonstration (evaluation must avoid these)."""
+    return DEMO_SEEDS[0] <= int(seed) < DEMO_SEEDS[1]
+
+
+# ----------------------------------------------------------------------------------------------
+# Keyframes: RLBench's macro-step rule (REFERENCE.md section 3)
+# ----------------------------------------------------------------------------------------------
+def keyframes(gripper_open: Sequence[float] | np.ndarray, joint_velocities: Sequence | np.ndarray,
+              stop_delta: float = 0.1, stop_buffer: int = 4) -> list[int]:
+    """Indices of the keyframes (macro-step ends) of a dense trajectory, RLBench's rule.
+
+    gripper_open (N,) 1 = open, 0 = closed (binarised at 0.5); joint_velocities (N, J).
+    Frame 0 is the initial observation and never a keyframe. Frame i is a keyframe when
+      * the gripper state changes (g_i != g_{i-1}), or
+      * the arm stops: every |joint velocity| <= stop_delta, the gripper state is the same over
+        frames i-2..i+1 (clamped at 0; this excludes the last two frames), and no stop was
+        detected in the previous `stop_buffer` frames (a stop at i blocks stops at i+1..i+4), or
+      * i is the last frame.
+    Finally, when the last two keyframes are adjacent frames, the second-to-last is dropped.
+    """
+    g = np.asarray(gripper_open, dtype=np.float64).reshape(-1)  # (N,)
+    v = np.asarray(joint_velocities, dtype=np.float64)
+    if v.ndim != 2 or v.shape[0] != g.shape[0]:
+        raise ValueError(f"keyframes: gripper_open has shape {np.shape(gripper_open)} and "
+                         f"joint_velocities {np.shape(joint_velocities)}; need (N,) and (N, J)")
+    if not (np.all(np.isfinite(g)) and np.all(np.isfinite(v))):
+        raise ValueError("keyframes: gripper_open / joint_velocities contain NaN or inf")
+    closed = g <= 0.5  # (N,) binarised gripper state
+    n = len(closed)
+    keys: list[int] = []
+    buffer = 0  # frames left during which a new stop is ignored
+    for i in range(n):
+        window = closed[max(i - 2, 0): i + 2]  # frames i-2..i+1
+        gripper_steady = i <= n - 3 and bool(np.all(window == closed[i]))
+        small_velocity = bool(np.all(np.abs(v[i]) <= stop_delta))
+        stopped = buffer <= 0 and small_velocity and gripper_steady
+        buffer = stop_buffer if stopped else buffer - 1
+        changed = i > 0 and closed[i] != closed[i - 1]
+        if i > 0 and (changed or stopped or i == n - 1):
+            keys.append(i)
+    if len(keys) > 1 and keys[-1] - 1 == keys[-2]:
+        keys.pop(-2)
+    return keys
+
+
+def macro_steps(gripper_open: np.ndarray, joint_velocities: np.ndarray, gripper_pose: np.ndarray,
+                pos_tol: float = 0.005, rot_tol_deg: float = 3.0) -> list[int]:
+    """keyframes(), then each run of consecutive keyframes at the same TCP pose (within pos_tol
+    metres and rot_tol_deg degrees of the run's previous one) is merged into its last keyframe.
+
+    Why: a move-then-gripper macro-step gives RLBench's rule up to three keyframes at one pose
+    (the arm stops with the old gripper state, the gripper state flips, the arm is still stopped
+    after the flip); merged, they are the one macro-step "go there, then open/close". This is our
+    addition, not RLBench's. gripper_pose (N, 7) xyz + xyzw."""
+    pose = np.asarray(gripper_pose, np.float64)
+    if pose.ndim != 2 or pose.shape[1] != 7 or len(pose) != len(np.asarray(gripper_open).reshape(-1)):
+        raise ValueError(f"macro_steps: gripper_pose has shape {pose.shape}; need (N, 7) with N = len(gripper_open)")
+    merged: list[int] = []
+    for k in keyframes(gripper_open, joint_velocities):
+        if merged and _same_pose(pose[merged[-1]], pose[k], pos_tol, rot_tol_deg):
+            merged[-1] = k
+        else:
+            merged.append(k)
+    return merged
+
+
+def _same_pose(a: np.ndarray, b: np.ndarray, pos_tol: float, rot_tol_deg: float) -> bool:
+    cos_half = min(1.0, abs(float(np.dot(a[3:], b[3:]) / (np.linalg.norm(a[3:]) * np.linalg.norm(b[3:])))))
+    return bool(np.linalg.norm(a[:3] - b[:3]) <= pos_tol and math.degrees(2 * math.acos(cos_half)) <= rot_tol_deg)
+
+
+# ----------------------------------------------------------------------------------------------
+# Episode files: deterministic .npz, atomic writes, loud errors
+# ----------------------------------------------------------------------------------------------
+class EpisodeFileError(ValueError):
+    """An episode file is truncated, corrupted, or not an episode file."""
+
+
+STEP_KEYS = ("rgb", "pcd", "gripper_pose", "gripper_open", "joint_positions", "intrinsics",
+             "extrinsics", "action")  # per-step arrays every episode has, leading dimension T
+OPTIONAL_STEP_KEYS = ("depth",)
+DENSE_KEYS = ("dense_gripper_open", "dense_joint_velocities", "dense_gripper_pose",
+              "dense_joint_positions", "dense_step_end")
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write `data` to `path` so that a reader (or a crash at any instant) sees either the old file
+    or the complete new one: tmp file in the same directory, fsync, os.replace, fsync the dir."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    if hasattr(os, "O_DIRECTORY"):  # make the rename itself durable
+        fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def pcd_from_depth(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
+    """World-frame point cloud of planar depth images (Sec. 3: "obtained by projecting a single
+    channel depth image ... using known camera intrinsics and extrinsics"), OpenCV pinhole:
+    p_cam = z * ((u - cx) / fx, (v - cy) / fy, 1), p_world = R p_cam + t.
+    depth (..., H, W), intrinsics (..., 3, 3), extrinsics (..., 4, 4) camera-to-world
+    -> (..., H, W, 3) float32 (computed in float64)."""
+    z = np.asarray(depth, np.float64)  # (...,H,W)
+    k = np.asarray(intrinsics, np.float64)[..., None, None, :, :]  # (...,1,1,3,3)
+    e = np.asarray(extrinsics, np.float64)
+    h, w = z.shape[-2:]
+    u = np.arange(w, dtype=np.float64)  # (W,) pixel column
+    v = np.arange(h, dtype=np.float64)[:, None]  # (H,1) pixel row
+    x = (u - k[..., 0, 2]) / k[..., 0, 0] * z  # (...,H,W)
+    y = (v - k[..., 1, 2]) / k[..., 1, 1] * z  # (...,H,W)
+    cam = np.stack([x, y, z], axis=-1)  # (...,H,W,3) camera frame
+    world = np.einsum("...ij,...hwj->...hwi", e[..., :3, :3], cam) + e[..., None, None, :3, 3]
+    return world.astype(np.float32)  # (...,H,W,3)
+
+
+PCD_TOL = 1e-5  # metres: a stored pcd this close to pcd_from_depth(depth, ...) is not stored
+
+
+def episode_bytes(episode: dict[str, Any]) -> bytes:
+    """Serialise an episode (arrays + JSON-able fields) to .npz bytes, deterministically.
+
+    Arrays become `<key>.npy` members (sorted by name, fixed timestamp, deflate level ZLIB_LEVEL);
+    every non-array field goes into the JSON member `meta.npy` (uint8 bytes). np.load reads it.
+    When the episode has `depth` and its `pcd` is pcd_from_depth(depth, intrinsics, extrinsics)
+    (within PCD_TOL), the pcd is not stored: load_episode recomputes it (the float point cloud
+    compresses badly, 2.6 of the 2.7 MB of a 6-step 128x128 episode; depth compresses ~6x)."""
+    arrays = {k: np.ascontiguousarray(v) for k, v in episode.items() if isinstance(v, np.ndarray)}
+    meta = {k: v for k, v in episode.items() if not isinstance(v, np.ndarray)}
+    meta["pcd_from_depth"] = False
+    if "pcd" in arrays and "depth" in arrays:
+        derived = pcd_from_depth(arrays["depth"], arrays["intrinsics"], arrays["extrinsics"])
+        if np.allclose(derived, arrays["pcd"], rtol=0.0, atol=PCD_TOL):
+            del arrays["pcd"]
+            meta["pcd_from_depth"] = True
+    meta_json = json.dumps(meta, sort_keys=True).encode()
+    arrays["meta"] = np.frombuffer(meta_json, dtype=np.uint8)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for key in sorted(arrays):
+            member = io.BytesIO()
+            np.lib.format.write_array(member, arrays[key], allow_pickle=False)
+            info = zipfile.ZipInfo(key + ".npy", date_time=ZIP_DATE)
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, member.getvalue(), compress_type=zipfile.ZIP_DEFLATED,
+                        compresslevel=ZLIB_LEVEL)
+    return buf.getvalue()
+
+
+def save_episode(path: str | Path, episode: dict[str, Any]) -> None:
+    """Atomically write one episode (see episode_bytes for the format)."""
+    atomic_write_bytes(path, episode_bytes(episode))
+
+
+def _bad_file(path: Path, why: str) -> EpisodeFileError:
+    return EpisodeFileError(f"{path}: {why}. The episode file is truncated or corrupted: delete it "
+                            f"and rerun demos.py (complete episodes are kept, missing ones regenerated).")
+
+
+def read_episode_meta(path: str | Path) -> dict[str, Any]:
+    """Only the JSON fields of an episode file (fast: decompresses the small `meta` member only)."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            raw = np.lib.format.read_array(io.BytesIO(zf.read("meta.npy")), allow_pickle=False)
+        return json.loads(raw.tobytes().decode())
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, KeyError, ValueError, EOFError, OSError, UnicodeDecodeError) as e:
+        raise _bad_file(path, f"cannot read its metadata ({type(e).__name__}: {e})") from e
+
+
+def load_episode(path: str | Path) -> dict[str, Any]:
+    """Load one episode: per-step arrays of length T (module docstring) + task, variation,
+    variation_spec, seed, instructions, ... Raises EpisodeFileError naming the file when it is
+    truncated, corrupted (zip CRC), or lacks the episode arrays."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            episode: dict[str, Any] = {}
+            for name in zf.namelist():
+                arr = np.lib.format.read_array(io.BytesIO(zf.read(name)), allow_pickle=False)
+                episode[name.removesuffix(".npy")] = arr
+    except FileNotFoundError:
+        raise
+    except (zipfile.BadZipFile, KeyError, ValueError, EOFError, OSError) as e:
+        raise _bad_file(path, f"{type(e).__name__}: {e}") from e
+    if "meta" not in episode:
+        raise _bad_file(path, "no `meta` member")
+    try:
+        meta = json.loads(episode.pop("meta").tobytes().decode())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise _bad_file(path, f"unreadable meta JSON ({e})") from e
+    needed = [k for k in STEP_KEYS if k != "pcd" or not meta.get("pcd_from_depth")]
+    missing = [k for k in needed if k not in episode]
+    if missing:
+        raise _bad_file(path, f"missing arrays {missing}")
+    lengths = {k: len(episode[k]) for k in STEP_KEYS + OPTIONAL_STEP_KEYS if k in episode}
+    if meta.get("pcd_from_depth") and "depth" not in episode:
+        raise _bad_file(path, "its pcd is stored as depth, but the depth array is missing")
+    if len(set(lengths.values())) != 1:
+        raise _bad_file(path, f"per-step arrays disagree on the number of steps: {lengths}")
+    if meta.pop("pcd_from_depth", False):
+        episode["pcd"] = pcd_from_depth(episode["depth"], episode["intrinsics"], episode["extrinsics"])
+    episode.update(meta)
+    return episode
+
+
+# ----------------------------------------------------------------------------------------------
+# Scripted experts
+# ----------------------------------------------------------------------------------------------
+# An expert is a generator `expert(env, rng)` that yields macro-step actions (8 floats, world frame:
+# xyz, quaternion xyzw, gripper_open). run_expert() sends each one to env.step, so the code after a
+# `yield` sees the state the action produced (closed loop through env.privileged()). Register one
+# with @expert("task_name"). Keep the steps few and the same for every episode of a task: a policy
+# imitates them from the observation and history alone.
+Expert = Callable[[Any, np.random.Generator], Iterator[np.ndarray]]
+EXPERTS: dict[str, Expert] = {}
+
+
+def expert(task: str) -> Callable[[Expert], Expert]:
+    """Decorator registering a scripted expert for `task` in EXPERTS."""
+    def register(fn: Expert) -> Expert:
+        EXPERTS[task] = fn
+        return fn
+    return register
+
+
+def act(xyz: Sequence[float], quat: Sequence[float] | None = None, gripper_open: float = 1.0) -> np.ndarray:
+    """One macro-step action: target TCP position xyz, orientation quaternion xyzw (default: the
+    gripper pointing down, sim.DOWN_QUAT), gripper state (1 open, 0 closed)."""
+    quat = _sim().DOWN_QUAT if quat is None else quat
+    return np.concatenate([np.asarray(xyz, np.float64), np.asarray(quat, np.float64),
+                           [float(gripper_open)]]).astype(np.float32)
+
+
+OPEN, CLOSED = 1.0, 0.0
+FINGER_BELOW_TCP = 0.015  # the fingertips reach this far below the TCP (sim.py's gripper)
+
+
+def down_yaw(yaw: float) -> np.ndarray:
+    """xyzw quaternion of the gripper pointing down, turned by `yaw` about world z:
+    q = Rz(yaw) * DOWN_QUAT with DOWN_QUAT = (1, 0, 0, 0)."""
+    return np.array([math.cos(yaw / 2), math.sin(yaw / 2), 0.0, 0.0])
+
+
+def yaw_of(quat_xyzw: Sequence[float]) -> float:
+    """Rotation about world z of an (upright) object, reduced modulo 90 degrees to [-45, 45)
+    (a cube looks the same every quarter turn)."""
+    x, y, z, w = quat_xyzw
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+@expert("reach_target")
+def reach_target_expert(env, rng):
+    """1 step: the TCP onto the red sphere's centre."""
+    yield act(env.privileged()["target"]["pos"], gripper_open=OPEN)
+
+
+def _above(button: dict) -> np.ndarray:
+    """Pre-press pose: the closed fingertips 5 cm above the button's cap."""
+    return act(np.asarray(button["pos"], np.float64) + [0, 0, FINGER_BELOW_TCP + 0.05], gripper_open=CLOSED)
+
+
+def _press(button: dict) -> np.ndarray:
+    """Press pose: the fingertips 8 mm below the cap top (a press needs > 3 mm of the 12 mm travel)."""
+    return act(np.asarray(button["pos"], np.float64) + [0, 0, FINGER_BELOW_TCP - 0.008], gripper_open=CLOSED)
+
+
+@expert("push_button")
+def push_button_expert(env, rng):
+    """2 steps: above the button (closing the gripper), press (the episode succeeds there)."""
+    button = env.privileged()["buttons"][0]
+    yield _above(button)
+    yield _press(button)
+
+
+@expert("push_buttons")
+def push_buttons_expert(env, rng):
+    """3 steps per target colour in the instructed order, the last one without the retreat:
+    above that button, press, back up above it. The straight retreat matters: sliding sideways
+    off a pressed cap can press it a second time ("wrong_order")."""
+    p = env.privileged()
+    by_colour = {b["colour"]: b for b in p["buttons"]}
+    for i, colour in enumerate(p["targets"]):
+        yield _above(by_colour[colour])
+        yield _press(by_colour[colour])
+        if i < len(p["targets"]) - 1:
+            yield _above(by_colour[colour])
+
+
+TOWER_TRAVEL_Z = 0.24  # TCP height of every sideways move in tower: a held cube clears a 3-cube tower
+
+
+@expert("tower")
+def tower_expert(env, rng):
+    """6 steps per cube, bottom to top (the last cube skips the retreat): above the cube at travel
+    height (open, turned to the cube's yaw), down to its centre + close (grasp), back up, over the
+    target, down onto the tower + open, back up. Every sideways move happens at TOWER_TRAVEL_Z, so
+    the open fingers never sweep the tower or the other cubes."""
+    p = env.privileged()
+    target = np.asarray(p["target"]["pos"], np.float64)
+    edge = p["blocks"][0]["size"]
+    for level, colour in enumerate(p["order"]):
+        block = next(b for b in env.privileged()["blocks"] if b["colour"] == colour)
+        centre, q = np.asarray(block["pos"], np.float64), down_yaw(yaw_of(block["quat"]))
+        above_cube = np.array([centre[0], centre[1], TOWER_TRAVEL_Z])
+        above_tower = np.array([target[0], target[1], TOWER_TRAVEL_Z])
+        place = np.array([target[0], target[1], edge / 2 + edge * level + 0.005])  # 5 mm above rest
+        yield act(above_cube, q, OPEN)
+        yield act(centre, q, CLOSED)
+        yield act(above_cube, q, CLOSED)
+        yield act(above_tower, q, CLOSED)
+        yield act(place, q, OPEN)
+        if level < len(p["order"]) - 1:
+            yield act(above_tower, q, OPEN)
+
+
+# ----------------------------------------------------------------------------------------------
+# Running an expert: one episode
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class Rollout:
+    """What run_expert returns: the recorded macro-steps and how the episode ended."""
+    observations: list[dict]  # o_1..o_T, the observation before each action
+    actions: list[np.ndarray]  # a_1..a_T (the paper's targets a_2..a_{T+1}), (8,) float32 each
+    info: dict  # the last info returned by the env (success, failure, instructions, variation)
+    dense: list[dict] = field(default_factory=list)  # per macro-step info["dense"] (record_dense envs)
+    initial_obs: dict | None = None  # the reset observation (starts the dense trajectory)
+
+    @property
+    def success(self) -> bool:
+        return bool(self.info.get("success", False))
+
+    @property
+    def failure(self) -> str:
+        if self.success:
+            return ""
+        return str(self.info.get("failure") or "expert_incomplete")
+
+
+def run_expert(env, task: str, seed: int, variation: int | dict = 0) -> Rollout:
+    """Reset `env` with (seed, variation) and let EXPERTS[task] act until the episode ends."""
+    if task not in EXPERTS:
+        raise KeyError(f"no expert for task {task!r}; experts exist for {sorted(EXPERTS)}")
+    obs, info = env.reset(seed=int(seed), options={"variation": variation})
+    rollout = Rollout(observations=[], actions=[], info=info, initial_obs=obs)
+    rng = np.random.default_rng(seed)
+    for action in EXPERTS[task](env, rng):
+        action = np.asarray(action, np.float32).reshape(8)
+        rollout.observations.append(obs)
+        rollout.actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        rollout.info = info
+        if "dense" in info:
+            rollout.dense.append(info["dense"])
+        if terminated or truncated:
+            break
+    return rollout
+
+
+def episode_from_rollout(rollout: Rollout, meta: dict[str, Any]) -> dict[str, Any]:
+    """Stack a successful rollout into the episode dict that save_episode writes."""
+    obs = rollout.observations
+    ep: dict[str, Any] = {
+        "rgb": np.stack([o["rgb"] for o in obs]).astype(np.uint8),  # (T,K,H,W,3)
+        "pcd": np.stack([o["pcd"] for o in obs]).astype(np.float32),  # (T,K,H,W,3)
+        "depth": np.stack([o["depth"] for o in obs]).astype(np.float32),  # (T,K,H,W)
+        "gripper_pose": np.stack([o["gripper_pose"] for o in obs]).astype(np.float32),  # (T,7)
+        "gripper_open": np.array([o["gripper_open"] for o in obs], np.float32),  # (T,)
+        "joint_positions": np.stack([o["joint_positions"] for o in obs]).astype(np.float32),  # (T,6)
+        "intrinsics": np.stack([o["intrinsics"] for o in obs]).astype(np.float32),  # (T,K,3,3)
+        "extrinsics": np.stack([o["extrinsics"] for o in obs]).astype(np.float32),  # (T,K,4,4)
+        "action": np.stack(rollout.actions).astype(np.float32),  # (T,8)
+    }
+    if rollout.dense:
+        ep.update(dense_trajectory(rollout))
+    ep.update(meta)
+    ep["n_steps"] = len(rollout.actions)
+    ep["instructions"] = list(rollout.info["instructions"])
+    ep["variation_spec"] = rollout.info["variation"]["spec"]
+    return ep
+
+
+def dense_trajectory(rollout: Rollout) -> dict[str, np.ndarray]:
+    """Concatenate the per-tick records of all macro-steps, preceded by the initial state (frame 0,
+    at rest). dense_step_end[t] = index of the last frame of macro-step t."""
+    o0 = rollout.initial_obs
+    frames = {"gripper_open": [np.array([o0["gripper_open"]], np.float32)],
+              "joint_velocities": [np.zeros((1, 6), np.float32)],
+              "gripper_pose": [np.asarray(o0["gripper_pose"], np.float32)[None]],
+              "joint_positions": [np.asarray(o0["joint_positions"], np.float32)[None]]}
+    ends, count = [], 1
+    for d in rollout.dense:
+        n_ticks = len(d["gripper_open"])
+        frames["gripper_open"].append(np.asarray(d["gripper_open"], np.float32).reshape(n_ticks))
+        for k in ("joint_velocities", "gripper_pose", "joint_positions"):
+            frames[k].append(np.asarray(d[k], np.float32).reshape(n_ticks, -1))
+        count += n_ticks
+        ends.append(count - 1)
+    out = {f"dense_{k}": np.concatenate(v) for k, v in frames.items()}  # (N,...) each
+    out["dense_step_end"] = np.array(ends, np.int64)  # (T,)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Generation: jobs, workers, resume
+# ----------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """Git commit of this repository (+ '+dirty' if demos.py or sim.py differ from it), or 'unknown'."""
+    try:
+        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "demos.py", "sim.py"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _image_hw(image_size: int | Sequence[int]) -> tuple[int, int]:
+    if isinstance(image_size, (int, np.integer)):
+        return int(image_size), int(image_size)
+    h, w = (int(s) for s in image_size)
+    return h, w
+
+
+@dataclass(frozen=True)
+class Job:
+    """One episode to produce (picklable, sent to a worker process)."""
+    task: str
+    variation: int
+    n: int  # episode index within the variation
+    path: str  # final .npz path
+    image_size: tuple[int, int]
+    cameras: tuple[str, ...]
+    dense: bool
+
+
+_ENVS: dict[tuple, Any] = {}  # per-process env cache: one env per (task, image size, cameras, ...)
+
+
+def _env_for(task: str, image_size: tuple[int, int], cameras: tuple[str, ...], dense: bool):
+    key = (task, image_size, cameras, dense)
+    if key not in _ENVS:
+        _ENVS[key] = _sim().make(task, image_size=image_size, cameras=cameras, render_depth=True,
+                                 record_dense=dense)
+    return _ENVS[key]
+
+
+def episode_path(out: str | Path, task: str, variation: int, n: int) -> Path:
+    return Path(out) / task / str(variation) / f"episode_{n}.npz"
+
+
+def produce_episode(job: Job) -> dict[str, Any]:
+    """Run the expert from the episode's seed sequence until it succeeds; write the episode.
+    Returns a small summary (seed, attempt, steps, discarded failure reasons)."""
+    env = _env_for(job.task, job.image_size, job.cameras, job.dense)
+    discarded: list[str] = []
+    for attempt in range(MAX_ATTEMPTS):
+        seed = demo_seed(job.variation, job.n, attempt)
+        rollout = run_expert(env, job.task, seed, job.variation)
+        if rollout.success:
+            meta = {"format": EPISODE_FORMAT, "task": job.task, "variation": job.variation,
+                    "episode": job.n, "seed": seed, "attempt": attempt, "discarded": discarded,
+                    "image_size": list(job.image_size), "cameras": list(job.cameras),
+                    "dense": job.dense, "code_version": code_version()}
+            save_episode(job.path, episode_from_rollout(rollout, meta))
+            return {"path": job.path, "seed": seed, "attempt": attempt, "n_steps": len(rollout.actions),
+                    "discarded": discarded}
+        discarded.append(rollout.failure)
+    raise RuntimeError(f"{job.task} variation {job.variation} episode {job.n}: the expert failed "
+                       f"{MAX_ATTEMPTS} attempts (seeds {demo_seed(job.variation, job.n, 0)}..): "
+                       f"{dict(Counter(discarded))}")
+
+
+def resolve_variations(task: str, variations: str | int | Sequence[int]) -> list[int]:
+    """'train' | 'test' | 'all' | '0,3,7' | int | list of ints -> sorted list of variation ids."""
+    sim = _sim()
+    if isinstance(variations, str) and variations in ("train", "test", "all"):
+        return [int(v) for v in sim.variation_ids(task, variations)]
+    if isinstance(variations, str):
+        try:
+            ids = [int(s) for s in variations.split(",") if s.strip()]
+        except ValueError:
+            raise ValueError(f"--variations {variations!r}: use train, test, all, or comma-separated ids")
+    elif isinstance(variations, (int, np.integer)):
+        ids = [int(variations)]
+    else:
+        ids = [int(v) for v in variations]
+    valid = set(int(v) for v in sim.variation_ids(task, "all"))
+    bad = [v for v in ids if v not in valid]
+    if bad or not ids:
+        raise ValueError(f"task {task}: variation ids {bad or ids} do not exist (valid: 0..{max(valid)})")
+    return sorted(set(ids))
+
+
+def resolve_tasks(task: str | Sequence[str] = "", task_set: str = "") -> list[str]:
+    """A task name, comma list or list of names, or a task set name -> list of known task names."""
+    sim = _sim()
+    if task_set:
+        try:
+            tasks = list(sim.TASK_SETS[task_set])
+        except KeyError as e:  # sim names the set's missing tasks, or the known sets
+            raise ValueError(e.args[0]) from None
+    else:
+        tasks = [t.strip() for t in task.split(",") if t.strip()] if isinstance(task, str) else list(task)
+    for t in tasks:
+        if t not in sim.TASKS:
+            raise ValueError(f"unknown task {t!r}; known tasks: {sorted(sim.TASKS)}")
+        if t not in EXPERTS:
+            raise ValueError(f"task {t!r} has no scripted expert yet; experts: {sorted(EXPERTS)}")
+    if not tasks:
+        raise ValueError("no task given (--task NAME[,NAME] or --task-set NAME)")
+    return tasks
+
+
+def _is_complete(path: Path) -> bool:
+    """An episode file that exists and whose zip directory and meta are readable. Atomic writes make
+    a half-written final file impossible; this also catches files damaged afterwards."""
+    if not path.exists():
+        return False
+    try:
+        read_episode_meta(path)
+        return True
+    except EpisodeFileError:
+        return False
+
+
+class _Lock:
+    """Exclusive advisory lock on <dataset>/.lock while generating (no-op without fcntl)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = open(self.path, "a")
+        if fcntl is not None:
+            fcntl.flock(self.f, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc):
+        if fcntl is not None:
+            fcntl.flock(self.f, fcntl.LOCK_UN)
+        self.f.close()
+
+
+def _settings(image_size: tuple[int, int], cameras: Sequence[str], dense: bool) -> dict:
+    return {"image_size": list(image_size), "cameras": list(cameras), "dense": bool(dense)}
+
+
+def write_metadata(out: str | Path, task: str, settings: dict) -> dict:
+    """Rebuild <out>/<task>/metadata.json from the episode files on disk (so it is right after any
+    interrupted run) and write it atomically."""
+    sim = _sim()
+    root = Path(out) / task
+    variations: dict[str, Any] = {}
+    for vdir in sorted((d for d in root.iterdir() if d.is_dir() and d.name.isdigit()), key=lambda d: int(d.name)):
+        vid = int(vdir.name)
+        spec = sim.variation_spec(task, vid)
+        episodes, discarded = {}, Counter()
+        for f in sorted(vdir.glob("episode_*.npz"), key=lambda p: int(p.stem.split("_")[1])):
+            if not _is_complete(f):
+                continue
+            m = read_episode_meta(f)
+            episodes[str(m["episode"])] = {"file": f"{vid}/{f.name}", "seed": m["seed"],
+                                           "attempt": m["attempt"], "n_steps": m["n_steps"]}
+            discarded.update(m["discarded"])
+        variations[str(vid)] = {"spec": spec, "instructions": list(sim.instructions(task, spec)),
+                                "episodes": episodes, "discarded": dict(discarded)}
+    t = sim.TASKS[task]
+    meta = {"format": EPISODE_FORMAT, "task": task, "category": t.category, "max_steps": int(t.max_steps),
+            **settings, "code_version": code_version(),
+            "seed_scheme": "seed = 1_000_000_000 + 1_000_000 * variation + 100 * episode + attempt",
+            "variations": variations}
+    atomic_write_bytes(root / "metadata.json", json.dumps(meta, indent=1, sort_keys=True).encode())
+    return meta
+
+
+def _check_settings(out: Path, task: str, settings: dict) -> None:
+    meta_path = out / task / "metadata.json"
+    if meta_path.exists():
+        old = json.loads(meta_path.read_text())
+        diff = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
+        if diff:
+            raise ValueError(f"{meta_path}: this dataset was generated with other settings "
+                             f"(existing, requested): {diff}. Use another --out or delete {out / task}.")
+
+
+def generate(task: str | Sequence[str], variations: str | int | Sequence[int] = "train",
+             episodes_per_variation: int = 10, out: str | Path = "data",
+             image_size: int | Sequence[int] = 128, cameras: Sequence[str] | None = None,
+             workers: int = 1, dense: bool = False, progress: bool = True) -> Path:
+    """Make sure <out>/<task>/<v>/episode_<n>.npz exists for every task, variation v and
+    n < episodes_per_variation; generate only the missing ones (idempotent, resumable). Returns the
+    dataset root `out` (what EpisodeDataset takes)."""
+    sim = _sim()
+    out = Path(out)
+    cameras = tuple(sim.CAMERAS if cameras is None else
+                    ([c.strip() for c in cameras.split(",")] if isinstance(cameras, str) else cameras))
+    hw = _image_hw(image_size)
+    settings = _settings(hw, cameras, dense)
+    tasks = resolve_tasks(task)
+    if episodes_per_variation < 1:
+        raise ValueError(f"episodes_per_variation must be >= 1, got {episodes_per_variation}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    with _Lock(out / ".lock"):
+        for t in tasks:
+            _check_settings(out, t, settings)
+        jobs = []
+        for t in tasks:
+            for v in resolve_variations(t, variations):
+                vdir = out / t / str(v)
+                for stale in vdir.glob(".*.tmp"):  # left by a process killed mid-write
+                    stale.unlink(missing_ok=True)
+                for n in range(episodes_per_variation):
+                    path = episode_path(out, t, v, n)
+                    if not _is_complete(path):
+                        jobs.append(Job(t, v, n, str(path), hw, cameras, dense))
+        _run_jobs(jobs, workers, progress)
+        for t in tasks:
+            write_metadata(out, t, settings)
+    return out
+
+
+def _run_jobs(jobs: list[Job], workers: int, progress: bool) -> None:
+    if not jobs:
+        return
+    from tqdm import tqdm
+    bar = tqdm(total=len(jobs), desc="demos", unit="ep", disable=not progress, dynamic_ncols=True)
+    discarded = 0
+
+    def done(result: dict) -> None:
+        nonlocal discarded
+        discarded += len(result["discarded"])
+        bar.set_postfix(discarded=discarded)
+        bar.update(1)
+
+    try:
+        if workers == 1:
+            for job in jobs:
+                done(produce_episode(job))
+            return
+        ctx = multiprocessing.get_context("spawn")  # each worker: fresh interpreter, its own env/GL
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futures = [pool.submit(produce_episode, job) for job in jobs]
+            try:
+                for fut in concurrent.futures.as_completed(futures):
+                    done(fut.result())
+            except concurrent.futures.process.BrokenProcessPool as e:
+                raise RuntimeError("a demo worker process died (killed, or out of memory); complete "
+                                   "episodes are kept: rerun the same command to resume") from e
+            finally:
+                for fut in futures:
+                    fut.cancel()
+    finally:
+        bar.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Verification: replay the stored actions from the stored seed
+# ----------------------------------------------------------------------------------------------
+def verify_episode(path: str | Path) -> dict[str, Any]:
+    """Replay an episode's actions in a fresh env built from its stored settings and seed.
+    Returns {"success": bool, "failure": str|None, "identical_obs": bool (every stored rgb and
+    depth image equals the replayed one bit for bit)}."""
+    ep = load_episode(path)
+    env = _sim().make(ep["task"], image_size=tuple(ep["image_size"]), cameras=tuple(ep["cameras"]),
+                      render_depth=True, record_dense=False)
+    obs, info = env.reset(seed=int(ep["seed"]), options={"variation": int(ep["variation"])})
+    identical = True
+    for t, action in enumerate(ep["action"]):
+        identical &= bool(np.array_equal(obs["rgb"], ep["rgb"][t]) and np.array_equal(obs["depth"], ep["depth"][t]))
+        obs, reward, terminated, truncated, info = env.step(action)
+        if (terminated or truncated) and t < len(ep["action"]) - 1:
+            break
+    if hasattr(env, "close"):
+        env.close()
+    return {"success": bool(info["success"]), "failure": info.get("failure"), "identical_obs": identical}
+
+
+# ----------------------------------------------------------------------------------------------
+# Training data: a torch Dataset of whole episodes
+# ----------------------------------------------------------------------------------------------
+class EpisodeDataset(Dataset):
+    """Whole episodes of one or more tasks, padded to T = max_steps with `step_mask`.
+
+    root: the dataset root (<root>/<task>/metadata.json). tasks: names (task_id = index in this list).
+    variations: "train" | "test" | "all" | list of ids | dict task -> list of ids | None = every
+    variation on disk. Item: dict of torch tensors `rgb` (T,K,H,W,3) uint8, `pcd` (T,K,H,W,3),
+    `gripper_pose` (T,7), `gripper_open` (T,), `joint_positions` (T,6), `intrinsics` (T,K,3,3),
+    `extrinsics` (T,K,4,4), `action` (T,8), `step_mask` (T,) bool, `task_id` () long, (`depth`
+    (T,K,H,W) with with_depth=True), plus `task`,
+    `variation`, `seed`, `instructions` (all synthetic instructions of the variation), `n_steps`.
+    Padded steps repeat the last real step (finite values everywhere) and have step_mask False.
+    Decoded episodes are kept in memory up to `cache_bytes` (training reads each one many times).
+    Batch with `collate_episodes`.
+    """
+
+    def __init__(self, root: str | Path, tasks: str | Sequence[str], variations: Any = None,
+                 max_steps: int | None = None, episodes_per_variation: int | None = None,
+                 cache_bytes: int = 2 << 30, with_depth: bool = False):
+        self.root = Path(root)
+        self.tasks = [tasks] if isinstance(tasks, str) else list(tasks)
+        known = sorted(p.parent.name for p in self.root.glob("*/metadata.json"))
+        self.meta: dict[str, dict] = {}
+        for t in self.tasks:
+            if t not in known:
+                raise ValueError(f"unknown task {t!r} in dataset {self.root}; known tasks there: {known}. "
+                                 f"Generate it with `python demos.py --task {t} --out {self.root}`.")
+            self.meta[t] = json.loads((self.root / t / "metadata.json").read_text())
+        self.items: list[tuple[str, int, Path]] = []  # (task, variation id, file)
+        self.longest = 0  # most macro-steps of any selected episode (max_steps=ds.longest pads least)
+        for t in self.tasks:
+            on_disk = sorted(int(v) for v in self.meta[t]["variations"])
+            if variations is None:
+                wanted = on_disk
+            elif isinstance(variations, dict):
+                wanted = [int(v) for v in variations.get(t, on_disk)]
+            else:
+                wanted = resolve_variations(t, variations)
+            for v in wanted:
+                eps = self.meta[t]["variations"].get(str(v), {}).get("episodes", {})
+                if not eps:
+                    raise ValueError(f"{self.root / t}: no episodes of variation {v}; on disk: {on_disk}")
+                ns = sorted(int(n) for n in eps)[:episodes_per_variation]
+                self.items += [(t, v, self.root / t / eps[str(n)]["file"]) for n in ns]
+                self.longest = max([self.longest] + [int(eps[str(n)]["n_steps"]) for n in ns])
+        self.max_steps = int(max_steps or max(int(self.meta[t]["max_steps"]) for t in self.tasks))
+        if self.longest > self.max_steps:
+            raise ValueError(f"max_steps={self.max_steps} but the longest episode has {self.longest} steps")
+        self.with_depth = with_depth
+        self.cache_bytes = cache_bytes
+        self._cache: dict[int, dict] = {}
+        self._cached_bytes = 0
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def instructions(self, task: str, variation: int) -> list[str]:
+        return list(self.meta[task]["variations"][str(variation)]["instructions"])
+
+    def _episode(self, i: int) -> dict:
+        if i in self._cache:
+            return self._cache[i]
+        full = load_episode(self.items[i][2])
+        keys = STEP_KEYS + (("depth",) if self.with_depth else ())
+        ep = {k: full[k] for k in keys} | {"n_steps": full["n_steps"], "seed": full["seed"]}  # what items need
+        size = sum(v.nbytes for v in ep.values() if isinstance(v, np.ndarray))
+        if self._cached_bytes + size <= self.cache_bytes:
+            self._cache[i] = ep
+            self._cached_bytes += size
+        return ep
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        task, variation, path = self.items[i]
+        ep = self._episode(i)
+        n = int(ep["n_steps"])
+        if n > self.max_steps:
+            raise ValueError(f"{path}: {n} steps > max_steps {self.max_steps}")
+        idx = np.minimum(np.arange(self.max_steps), n - 1)  # (T,) pad by repeating the last step
+        item: dict[str, Any] = {k: torch.from_numpy(np.ascontiguousarray(v[idx]))
+                                for k, v in ep.items() if isinstance(v, np.ndarray)}
+        item["step_mask"] = torch.arange(self.max_steps) < n  # (T,) bool
+        item["task_id"] = torch.tensor(self.tasks.index(task), dtype=torch.long)
+        item.update(task=task, variation=variation, seed=int(ep["seed"]), n_steps=n,
+                    instructions=self.instructions(task, variation))
+        return item
+
+
+def dataset_seeds(root: str | Path, variations: dict[str, Sequence[int]] | None = None) -> dict[str, dict[str, list[int]]]:
+    """Seeds of the stored episodes, {task: {variation id: [seed of episode 0, 1, ...]}}, read from
+    <root>/<task>/metadata.json (for a run's config, and for evaluate.py to prove disjointness)."""
+    root = Path(root)
+    tasks = list(variations) if variations else sorted(p.parent.name for p in root.glob("*/metadata.json"))
+    out: dict[str, dict[str, list[int]]] = {}
+    for t in tasks:
+        meta_path = root / t / "metadata.json"
+        if not meta_path.exists():
+            raise FileNotFoundError(f"{meta_path}: no such dataset metadata (generate it with demos.py)")
+        meta = json.loads(meta_path.read_text())
+        wanted = [str(v) for v in variations[t]] if variations else sorted(meta["variations"], key=int)
+        out[t] = {v: [e["seed"] for _, e in sorted(meta["variations"].get(v, {}).get("episodes", {}).items(),
+                                                   key=lambda kv: int(kv[0]))] for v in wanted}
+    return out
+
+
+def collate_episodes(batch: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stack tensors along a new batch dimension B; keep non-tensor fields as lists of length B."""
+    return {k: torch.stack([b[k] for b in batch]) if isinstance(batch[0][k], torch.Tensor)
+            else [b[k] for b in batch] for k in batch[0]}
+
+
+# ----------------------------------------------------------------------------------------------
+# Expert table
+# ----------------------------------------------------------------------------------------------
+def variation_families(task: str) -> dict[str, list[int]]:
+    """push_buttons / tower: variation ids grouped by sequence length (1, 2, 3); others: {"all": [0]}."""
+    sim = _sim()
+    ids = [int(v) for v in sim.variation_ids(task, "all")]
+    if len(ids) == 1:
+        return {"all": ids}
+    groups: dict[str, list[int]] = {}
+    for v in ids:
+        spec = sim.variation_spec(task, v)
+        (seq,) = [x for x in spec.values() if isinstance(x, (list, tuple))]
+        groups.setdefault(f"len{len(seq)}", []).append(v)
+    return dict(sorted(groups.items()))
+
+
+def expert_table(tasks: Sequence[str], episodes: int = 100, image_size: int = 32,
+                 progress: bool = True) -> list[dict[str, Any]]:
+    """Success rate and mean macro-steps of every expert, first attempt of each demo seed, over
+    `episodes` episodes per task and variation family (variations cycled within the family)."""
+    from tqdm import tqdm
+    sim = _sim()
+    rows = []
+    for task in tasks:
+        env = sim.make(task, image_size=image_size, cameras=sim.CAMERAS, render_depth=True)
+        for family, ids in variation_families(task).items():
+            succ, steps, failures, t0 = 0, [], Counter(), time.perf_counter()
+            for n in tqdm(range(episodes), desc=f"{task}/{family}", disable=not progress, leave=False):
+                v = ids[n % len(ids)]
+                r = run_expert(env, task, demo_seed(v, n // len(ids) % 10_000), v)
+                succ += r.success
+                steps.append(len(r.actions))
+                if not r.success:
+                    failures[r.failure] += 1
+            rows.append({"task": task, "family": family, "episodes": episodes, "success": succ / episodes,
+                         "mean_steps": float(np.mean(steps)), "failures": dict(failures),
+                         "seconds": time.perf_counter() - t0})
+    return rows
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| task | variations | episodes | success | mean macro-steps | s / episode | failures |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['task']} | {r['family']} | {r['episodes']} | {100 * r['success']:.0f}% | "
+                     f"{r['mean_steps']:.2f} | {r['seconds'] / r['episodes']:.2f} | {r['failures'] or ''} |")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------------
+def _f(default: Any, help: str) -> Any:
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class DemoConfig:
+    """Command-line options of demos.py (one flag per field)."""
+    task: str = _f("", "task name or comma-separated names (default: push_buttons; for "
+                       "--expert-table: every task with an expert)")
+    task_set: str = _f("", "a task set of sim.TASK_SETS (e.g. 10tasks); overrides --task")
+    variations: str = _f("train", "train | test | all | comma-separated variation ids")
+    episodes_per_variation: int = _f(10, "successful episodes to store per variation")
+    workers: int = _f(1, "parallel worker processes (each with its own simulator)")
+    out: str = _f("data", "dataset root: <out>/<task>/<variation>/episode_<n>.npz")
+    image_size: int = _f(128, "square camera image size in pixels")
+    cameras: str = _f("left_shoulder,right_shoulder,wrist", "comma-separated camera names")
+    dense: bool = _f(False, "also store the per-tick trajectory (for keyframe discovery)")
+    verify: bool = _f(False, "after generating, replay every requested episode and check success")
+    expert_table: bool = _f(False, "print the experts' success table instead of generating")
+    episodes: int = _f(100, "episodes per task and variation family for --expert-table")
+
+
+def parse_args(argv: Sequence[str] | None = None) -> DemoConfig:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(DemoConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action="store_true", help=f.metadata["help"])
+        else:
+            typ = {"int": int, "str": str}.get(f.type, f.type)
+            parser.add_argument(flag, type=typ, default=f.default, help=f.metadata["help"])
+    return DemoConfig(**vars(parser.parse_args(argv)))
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    cfg = parse_args(argv)
+    if cfg.expert_table:
+        tasks = (resolve_tasks(cfg.task, cfg.task_set) if (cfg.task or cfg.task_set)
+                 else [t for t in _sim().TASKS if t in EXPERTS])
+        rows = expert_table(tasks, cfg.episodes, image_size=min(cfg.image_size, 32))
+        print(format_table(rows))
+        return
+    cfg.task = cfg.task or "push_buttons"
+    tasks = resolve_tasks(cfg.task, cfg.task_set)
+    t0 = time.perf_counter()
+    out = generate(tasks, cfg.variations, cfg.episodes_per_variation, cfg.out, cfg.image_size,
+                   cfg.cameras, cfg.workers, dense=cfg.dense)
+    print(f"dataset ready under {out} ({time.perf_counter() - t0:.1f} s)")
+    for t in tasks:
+        meta = json.loads((out / t / "metadata.json").read_text())
+        n_ep = sum(len(v["episodes"]) for v in meta["variations"].values())
+        n_disc = sum(sum(v["discarded"].values()) for v in meta["variations"].values())
+        print(f"  {t}: {len(meta['variations'])} variations, {n_ep} episodes, {n_disc} expert attempts discarded")
+    if cfg.verify:
+        bad = []
+        paths = [episode_path(out, t, v, n) for t in tasks for v in resolve_variations(t, cfg.variations)
+                 for n in range(cfg.episodes_per_variation)]
+        from tqdm import tqdm
+        for p in tqdm(paths, desc="verify", unit="ep"):
+            r = verify_episode(p)
+            if not (r["success"] and r["identical_obs"]):
+                bad.append((str(p), r))
+        print(f"verify: {len(paths) - len(bad)}/{len(paths)} episodes replay to success with identical observations")
+        for p, r in bad:
+            print(f"  {p}: {r}")
+        if bad:
+            sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

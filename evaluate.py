@@ -1,0 +1,529 @@
+"""Evaluation of a trained Hiveformer: rollouts in sim.py, success rates with 95% Wilson intervals.
+
+Paper: Sec. 5.1 (success rate over unseen episodes, 500 per task), Sec. 5.3 / Table 4 and
+appendix D / Table 7 (seen vs unseen variations; synthetic, corrupted and human instructions:
+10 episodes per instruction), Table 3 (success per task category), Fig. 7 (attention maps).
+
+    python evaluate.py --checkpoint runs/X --episodes 100 --variations seen --instructions synthetic \\
+        --seed 0 --out results.json
+    python evaluate.py --checkpoint runs/X --variations unseen --instructions corrupted --seeds 0,1,2
+    python evaluate.py --checkpoint runs/X --instructions human.jsonl --episodes-per-instruction 10
+    python evaluate.py --checkpoint runs/X --episodes 10 --save-videos 3      # GIFs beside --out
+
+Python:
+    policy = evaluate.load_policy("runs/X")        # what robot.py uses
+    policy.reset("push the red button, then push the blue button")
+    action = policy.act(obs)                       # np.ndarray (8,): xyz, xyzw quaternion, gripper_open
+
+Episodes. Episode i of --seed s uses env seed s * 1_000_000 + i (s < 1000, i < 1_000_000): all
+below 1e9, disjoint from every demonstration seed (demos.py uses [1e9, 2e9); checked). Variations
+are cycled through a seeded permutation of the split (seen = the variations the checkpoint was
+trained on, unseen = sim's test split), one instruction per episode drawn from the variation's
+synthetic or corrupted set. The rollout uses the model's incremental inference: each step encodes
+only the new observation; the history's tokens are cached.
+
+Instruction files (--instructions FILE.jsonl): one JSON object per line,
+    {"task": "push_buttons", "variation": {"buttons": ["red", "azure"]}, "instruction": "..."}
+blank lines and lines starting with # are skipped; a malformed line raises an error naming
+FILE:LINE; an unknown task or colour names the value. Each instruction is run on
+--episodes-per-instruction episodes of its variation (paper: 10).
+
+results.json schema:
+    {
+      "checkpoint": str, "iteration": int, "code_version": str (of the checkpoint),
+      "instructions": "synthetic" | "corrupted" | FILE, "seeds": [int], "episodes": int,
+      "splits": {                                  # "seen", "unseen", or "instructions" (FILE mode)
+        SPLIT: {
+          "tasks": {TASK: STATS},                  # one per evaluated task
+          "overall": STATS,                        # all episodes of the split
+          "categories": {CATEGORY: {"tasks": [str], "success_rate": float}},  # Table 3 (multi-task)
+          "instructions": [                        # FILE mode only, in file order
+            {"line": int, "task": str, "variation": dict, "instruction": str, "seen": bool, **STATS}]
+        }
+      },
+      "videos": [str]                              # GIF paths
+    }
+    STATS = {"n_episodes": int, "successes": int, "success_rate": float, "ci95": [lo, hi] (Wilson),
+             "failures": {reason: count},          # sim's info["failure"], or "max_steps"
+             "per_seed": [float], "mean": float, "std": float,   # success rate per --seeds entry
+             "by_variation": {id or spec JSON: [successes, n]},
+             "seconds": float, "episodes_per_minute": float, "steps": mean macro-steps}
+
+Deviations from the paper
+- 95% Wilson intervals instead of the paper's mean and variance over episodes.
+- The default --episodes is 100 per task and split (the paper: 500 per task).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image, ImageDraw, ImageFont
+from tqdm import tqdm
+
+import demos
+import model as hive
+import sim
+import train
+
+EVAL_SEED_STRIDE = 1_000_000  # episode i of --seed s: env seed s * stride + i
+Z95 = 1.959963984540054  # standard normal quantile of 0.975
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+# ---------------------------------------------------------------------------------------------
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion (Wilson 1927)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def stats(episodes: list[dict], n_seeds_rates: list[float] | None = None) -> dict:
+    """STATS of the module docstring for a list of episode records."""
+    n = len(episodes)
+    k = sum(e["success"] for e in episodes)
+    failures: dict[str, int] = {}
+    by_var: dict[str, list[int]] = {}
+    for e in episodes:
+        if not e["success"]:
+            failures[e["failure"]] = failures.get(e["failure"], 0) + 1
+        key = str(e["variation"])
+        s_n = by_var.setdefault(key, [0, 0])
+        s_n[0] += int(e["success"])
+        s_n[1] += 1
+    per_seed = {}
+    for e in episodes:
+        per_seed.setdefault(e["seed_group"], []).append(e["success"])
+    rates = [float(np.mean(v)) for _, v in sorted(per_seed.items())]
+    seconds = float(sum(e["seconds"] for e in episodes))
+    return {
+        "n_episodes": n, "successes": int(k), "success_rate": k / n if n else 0.0,
+        "ci95": list(wilson_interval(k, n)), "failures": dict(sorted(failures.items())),
+        "per_seed": rates, "mean": float(np.mean(rates)) if rates else 0.0,
+        "std": float(np.std(rates)) if rates else 0.0,
+        "by_variation": by_var, "seconds": round(seconds, 2),
+        "episodes_per_minute": round(60 * n / seconds, 2) if seconds > 0 else 0.0,
+        "steps": float(np.mean([e["steps"] for e in episodes])) if n else 0.0,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy: a checkpoint + text encoder + incremental inference
+# ---------------------------------------------------------------------------------------------
+
+class Policy(hive.HiveformerPolicy):
+    """model.HiveformerPolicy (incremental inference: reset(instruction), then act(obs) -> (8,)
+    per macro-step, the history's tokens cached) + the checkpoint's config and input checks.
+
+    obs is sim.py's observation dict (rgb (K,H,W,3) uint8, pcd (K,H,W,3), gripper_pose (7,),
+    intrinsics (K,3,3), extrinsics (K,4,4)) with the checkpoint's cameras and image size. The
+    action is [x, y, z, qx, qy, qz, qw, gripper_open] in the world frame, gripper_open
+    thresholded at 0.5. After act(), `last_heatmap` is the predicted heatmap B_t (K,H,W) of Eq. 7."""
+
+    def __init__(self, net: torch.nn.Module, config: dict, encoder, device: torch.device | str = "cpu"):
+        super().__init__(net, encoder, device)
+        self.config = config
+        self.cameras = tuple(config["model"]["batch_cameras"])
+        self.image_size = int(config["model"]["image_size"])
+
+    def act(self, obs: dict) -> np.ndarray:
+        shape = tuple(np.shape(obs["rgb"]))
+        want = (len(self.cameras), self.image_size, self.image_size, 3)
+        if shape != want:
+            raise ValueError(f"observation rgb has shape {shape}; this checkpoint expects {want} "
+                             f"(cameras {list(self.cameras)}, {self.image_size}x{self.image_size})")
+        if self.cache is not None and self.cache.t >= self.model.cfg.max_steps:
+            raise RuntimeError(f"the episode is longer than the model's max_steps={self.model.cfg.max_steps}")
+        return super().act(obs)
+
+    @property
+    def last_heatmap(self) -> np.ndarray | None:
+        return self.last["heatmap"].numpy() if "heatmap" in self.last else None
+
+
+def load_policy(checkpoint_dir: str | Path, device: str = "auto") -> Policy:
+    """A Policy from a run (or snapshot) folder written by train.py (what robot.py calls)."""
+    dev = train.choose_device(device)
+    net, config = train.load_model(Path(checkpoint_dir), dev)
+    return Policy(net, config, train.encoder_from_config(config), dev)
+
+
+# ---------------------------------------------------------------------------------------------
+# Episodes: which seeds, variations and instructions
+# ---------------------------------------------------------------------------------------------
+
+def splits_for(config: dict) -> list[str]:
+    """seen, plus unseen when some trained task has test variations."""
+    has_test = any(len(sim.variation_ids(t, "test")) > 0 and sim.TASKS[t].n_variations > 1
+                   for t in config["trained_tasks"])
+    return ["seen", "unseen"] if has_test else ["seen"]
+
+
+def eval_seed(seed: int, i: int) -> int:
+    if not (0 <= seed < 1000 and 0 <= i < EVAL_SEED_STRIDE):
+        raise ValueError(f"evaluation needs 0 <= --seed < 1000 and fewer than {EVAL_SEED_STRIDE} episodes")
+    s = seed * EVAL_SEED_STRIDE + i
+    if demos.is_demo_seed(s):
+        raise AssertionError(f"evaluation seed {s} collides with the demonstration seed range {demos.DEMO_SEEDS}")
+    return s
+
+
+def split_variations(config: dict, task: str, split: str) -> list[int]:
+    if split == "seen":
+        return [int(v) for v in config["variations"][task]]
+    if split == "unseen":
+        return [int(v) for v in sim.variation_ids(task, "test")]
+    raise ValueError(f"unknown variation split {split!r}; use seen or unseen")
+
+
+def plan_episodes(config: dict, task: str, split: str, episodes: int, seed: int, kind: str) -> list[dict]:
+    """Episode records (env seed, variation, instruction) for one task and split."""
+    ids = split_variations(config, task, split)
+    if not ids:
+        return []
+    order = np.random.default_rng([seed, 11]).permutation(len(ids))
+    plan = []
+    for i in range(episodes):
+        env_seed = eval_seed(seed, i)
+        vid = ids[int(order[i % len(ids)])]
+        choices = sim.instructions(task, sim.variation_spec(task, vid), kind=kind)
+        instr = choices[int(np.random.default_rng([env_seed, 13]).integers(len(choices)))]
+        plan.append({"task": task, "seed": env_seed, "variation": vid, "instruction": instr, "seed_group": seed})
+    return plan
+
+
+def read_instruction_file(path: str | Path, known_tasks: list[str]) -> list[dict]:
+    """The JSONL instruction file of the module docstring, validated line by line."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"instruction file {path} does not exist")
+    rows = []
+    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        where = f"{path}:{line_no}"
+        try:
+            row = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{where}: not valid JSON ({e.msg} at column {e.colno})") from None
+        if not isinstance(row, dict):
+            raise ValueError(f"{where}: expected a JSON object, got {type(row).__name__}")
+        missing = [k for k in ("task", "variation", "instruction") if k not in row]
+        if missing:
+            raise ValueError(f"{where}: missing key(s) {missing}; each line needs task, variation, instruction")
+        task = row["task"]
+        if task not in sim.TASKS:
+            raise ValueError(f"{where}: unknown task {task!r}; known: {sorted(sim.TASKS)}")
+        if task not in known_tasks:
+            raise ValueError(f"{where}: task {task!r} is not one the checkpoint was trained on ({known_tasks})")
+        if not isinstance(row["instruction"], str) or not row["instruction"].strip():
+            raise ValueError(f"{where}: instruction must be a non-empty string")
+        try:
+            vid, spec = sim.TASKS[task].resolve_variation(row["variation"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{where}: bad variation {row['variation']!r} for {task}: {e}") from None
+        rows.append({"line": line_no, "task": task, "variation": spec, "variation_id": vid,
+                     "instruction": row["instruction"]})
+    if not rows:
+        raise ValueError(f"instruction file {path} has no instructions")
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# Rollouts and videos
+# ---------------------------------------------------------------------------------------------
+
+def rollout(env, policy: Policy, episode: dict, record: bool = False) -> dict:
+    """One episode; returns the record with success, failure, steps, seconds (and frames)."""
+    t0 = time.perf_counter()
+    obs, info = env.reset(seed=episode["seed"], options={"variation": episode.get("variation_spec", episode["variation"])})
+    policy.reset(episode["instruction"])
+    frames = []
+    terminated = truncated = False
+    steps = 0
+    while not (terminated or truncated):
+        action = policy.act(obs)
+        if record:
+            frames.append((obs["rgb"].copy(), policy.last_heatmap.copy()))
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps += 1
+    if record:
+        frames.append((obs["rgb"].copy(), None))
+    success = bool(info["success"])
+    failure = None if success else (info.get("failure") or "max_steps")
+    out = {**episode, "success": success, "failure": failure, "steps": steps, "seconds": time.perf_counter() - t0}
+    out.pop("variation_spec", None)
+    if record:
+        out["frames"] = frames
+    return out
+
+
+def heatmap_overlay(rgb: np.ndarray, heat: np.ndarray | None, vmax: float) -> np.ndarray:
+    """rgb (H,W,3) uint8 with the heatmap (H,W) blended in red (alpha proportional to mass)."""
+    img = rgb.astype(np.float32)
+    if heat is not None and vmax > 0:
+        a = np.clip(heat / vmax, 0, 1)[..., None] * 0.75  # (H,W,1)
+        img = img * (1 - a) + np.array([255.0, 0, 0]) * a
+    return img.clip(0, 255).astype(np.uint8)
+
+
+def save_gif(path: Path, frames: list, instruction: str, outcome: str, scale: int = 3) -> None:
+    """The K camera views side by side with the predicted heatmap (paper Fig. 7), instruction below."""
+    font = ImageFont.load_default()
+    images = []
+    for t, (rgb, heat) in enumerate(frames):
+        vmax = float(heat.max()) if heat is not None else 0.0
+        row = np.concatenate([heatmap_overlay(rgb[k], None if heat is None else heat[k], vmax)
+                              for k in range(rgb.shape[0])], axis=1)  # (H, K*W, 3)
+        img = Image.fromarray(row).resize((row.shape[1] * scale, row.shape[0] * scale), Image.NEAREST)
+        canvas = Image.new("RGB", (img.width, img.height + 36), "white")
+        canvas.paste(img, (0, 0))
+        draw = ImageDraw.Draw(canvas)
+        status = f"step {t}" if heat is not None else f"end: {outcome}"
+        draw.text((4, img.height + 3), instruction, fill="black", font=font)
+        draw.text((4, img.height + 19), status, fill="black", font=font)
+        images.append(canvas)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    train.atomic_write(path, lambda p: images[0].save(p, format="GIF", save_all=True, append_images=images[1:],
+                                                      duration=900, loop=0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation
+# ---------------------------------------------------------------------------------------------
+
+class EnvPool:
+    """One env per task, built with the checkpoint's image size and cameras."""
+
+    def __init__(self, config: dict):
+        self.config, self.envs = config, {}
+
+    def __call__(self, task: str):
+        if task not in self.envs:
+            self.envs[task] = sim.make(task, image_size=int(self.config["image_size"]),
+                                       cameras=tuple(self.config["cameras"]), render_depth=True)
+        return self.envs[task]
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+
+
+def run_plan(policy: Policy, envs: EnvPool, plan: list[dict], save_videos: int, video_dir: Path | None,
+             label: str, progress: bool = True) -> tuple[list[dict], list[str]]:
+    """Roll out every planned episode; the first `save_videos` of each task become GIFs."""
+    results, videos, per_task = [], [], {}
+    for ep in tqdm(plan, desc=f"eval {label}", disable=not progress, dynamic_ncols=True, leave=False):
+        k = per_task.get(ep["task"], 0)
+        per_task[ep["task"]] = k + 1
+        record = video_dir is not None and k < save_videos
+        res = rollout(envs(ep["task"]), policy, ep, record=record)
+        if record:
+            path = video_dir / f"{label}_{ep['task']}_{k:02d}_seed{ep['seed']}.gif"
+            save_gif(path, res.pop("frames"), ep["instruction"], "success" if res["success"] else res["failure"])
+            videos.append(str(path))
+        results.append(res)
+    return results, videos
+
+
+def summarise(results: list[dict], tasks: list[str]) -> dict:
+    split = {"tasks": {t: stats([r for r in results if r["task"] == t]) for t in tasks
+                       if any(r["task"] == t for r in results)},
+             "overall": stats(results)}
+    if len(split["tasks"]) > 1:
+        cats: dict[str, list[str]] = {}
+        for t in split["tasks"]:
+            cats.setdefault(sim.TASKS[t].category, []).append(t)
+        split["categories"] = {c: {"tasks": ts, "success_rate": float(np.mean([split["tasks"][t]["success_rate"]
+                                                                                for t in ts]))}
+                               for c, ts in sorted(cats.items())}
+    return split
+
+
+def evaluate_policy(policy: Policy, config: dict, split: str, episodes: int, seeds: list[int] | int = 0,
+                    instructions: str = "synthetic", tasks: list[str] | None = None, save_videos: int = 0,
+                    video_dir: Path | None = None, progress: bool = True, envs: EnvPool | None = None) -> dict:
+    """One split ("seen" / "unseen") of the checkpoint's tasks, over one or more seeds."""
+    seeds = [seeds] if isinstance(seeds, int) else list(seeds)
+    tasks = tasks or config["trained_tasks"]
+    own_envs = envs is None
+    envs = envs or EnvPool(config)
+    try:
+        plan = [ep for s in seeds for t in tasks for ep in plan_episodes(config, t, split, episodes, s, instructions)]
+        results, videos = run_plan(policy, envs, plan, save_videos, video_dir, split, progress)
+    finally:
+        if own_envs:
+            envs.close()
+    out = summarise(results, tasks)
+    out["videos"] = videos
+    return out
+
+
+def evaluate_instruction_file(policy: Policy, config: dict, rows: list[dict], episodes_per_instruction: int,
+                              seeds: list[int], save_videos: int, video_dir: Path | None, progress: bool = True) -> dict:
+    """FILE.jsonl mode: each instruction on `episodes_per_instruction` episodes of its variation."""
+    envs = EnvPool(config)
+    plan = []
+    for s in seeds:
+        i = 0
+        for row in rows:
+            for _ in range(episodes_per_instruction):
+                plan.append({"task": row["task"], "seed": eval_seed(s, i), "variation": row["variation_id"]
+                             if row["variation_id"] is not None else json.dumps(row["variation"], sort_keys=True),
+                             "variation_spec": row["variation"], "instruction": row["instruction"],
+                             "seed_group": s, "line": row["line"]})
+                i += 1
+    try:
+        results, videos = run_plan(policy, envs, plan, save_videos, video_dir, "instructions", progress)
+    finally:
+        envs.close()
+    out = summarise(results, sorted({r["task"] for r in rows}))
+    seen_specs = {t: [sim.variation_spec(t, v) for v in config["variations"].get(t, [])] for t in config["trained_tasks"]}
+    out["instructions"] = [{"line": row["line"], "task": row["task"], "variation": row["variation"],
+                            "instruction": row["instruction"], "seen": row["variation"] in seen_specs.get(row["task"], []),
+                            **stats([r for r in results if r["line"] == row["line"]])} for row in rows]
+    out["videos"] = videos
+    return out
+
+
+def checkpoint_iteration(folder: Path) -> int:
+    return int(train.read_json(Path(folder) / "checkpoint.json", "checkpoint pointer")["iteration"])
+
+
+def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int = 0, device: str = "auto",
+                 save_videos: int = 0) -> dict:
+    """train.py's final evaluation: every split of the run, written to <run>/results.json."""
+    run_dir = Path(run_dir)
+    policy = load_policy(run_dir, device)
+    envs = EnvPool(policy.config)
+    try:
+        splits = {s: evaluate_policy(policy, policy.config, s, episodes, [seed], save_videos=save_videos,
+                                     video_dir=run_dir / "videos", envs=envs) for s in splits_for(policy.config)}
+    finally:
+        envs.close()
+    results = package(run_dir, policy.config, splits, "synthetic", [seed], episodes)
+    train.write_json(run_dir / "results.json", results)
+    return results
+
+
+def package(checkpoint: Path, config: dict, splits: dict, instructions: str, seeds: list[int], episodes: int) -> dict:
+    videos = [v for s in splits.values() for v in s.pop("videos", [])]
+    return {"checkpoint": str(checkpoint), "iteration": checkpoint_iteration(checkpoint),
+            "code_version": config.get("code_version"), "instructions": instructions, "seeds": seeds,
+            "episodes": episodes, "splits": splits, "videos": videos}
+
+
+def pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def markdown_table(results: dict) -> str:
+    """Per split and task: success %, 95% CI, mean ± std over seeds, failures; categories."""
+    lines = ["| split | task | episodes | success % | 95% CI | mean ± std (seeds) | failures |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for split, res in results["splits"].items():
+        rows = list(res["tasks"].items()) + ([("all", res["overall"])] if len(res["tasks"]) > 1 else [])
+        for task, st in rows:
+            lo, hi = st["ci95"]
+            fails = ", ".join(f"{k} {v}" for k, v in st["failures"].items()) or "-"
+            lines.append(f"| {split} | {task} | {st['n_episodes']} | {pct(st['success_rate'])} | "
+                         f"{pct(lo)}-{pct(hi)} | {pct(st['mean'])} ± {pct(st['std'])} | {fails} |")
+    for split, res in results["splits"].items():
+        if "categories" in res:
+            cats = res["categories"]
+            lines += ["", f"Per category ({split}, Table 3):", "| " + " | ".join(cats) + " | avg |",
+                      "|" + " --- |" * (len(cats) + 1),
+                      "| " + " | ".join(pct(c["success_rate"]) for c in cats.values())
+                      + f" | {pct(np.mean([c['success_rate'] for c in cats.values()]))} |"]
+        if "instructions" in res:
+            lines += ["", "| line | task | seen | instruction | success % |", "| --- | --- | --- | --- | --- |"]
+            lines += [f"| {r['line']} | {r['task']} | {'yes' if r['seen'] else 'no'} | {r['instruction']} | "
+                      f"{pct(r['success_rate'])} |" for r in res["instructions"]]
+    return "\n".join(lines)
+
+
+@dataclass
+class EvalConfig:
+    checkpoint: str = ""  # run or snapshot folder written by train.py
+    episodes: int = 100  # episodes per task and split (paper: 500 per task)
+    variations: str = "seen"  # seen (the checkpoint's training variations) | unseen (sim's test split) | both
+    instructions: str = "synthetic"  # synthetic | corrupted | FILE.jsonl of {task, variation, instruction}
+    episodes_per_instruction: int = 10  # FILE.jsonl mode: episodes per instruction (paper: 10)
+    tasks: str = ""  # comma list: evaluate only these of the checkpoint's tasks
+    seed: int = 0  # evaluation seed (episode i uses env seed seed * 1e6 + i)
+    seeds: str = ""  # comma list of seeds: report mean ± std over them (overrides --seed)
+    out: str = "results.json"  # results file (schema in the module docstring)
+    save_videos: int = 0  # write GIFs of the first N rollouts of each task (beside --out, in videos/)
+    device: str = "auto"  # auto | cpu | cuda | mps
+    progress: bool = True  # show a progress bar
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """The CLI's job: evaluate, write --out, return the results dict."""
+    if not cfg.checkpoint:
+        raise ValueError("--checkpoint is required (a run folder written by train.py)")
+    policy = load_policy(cfg.checkpoint, cfg.device)
+    config = policy.config
+    seeds = [int(s) for s in cfg.seeds.split(",") if s.strip()] if cfg.seeds else [cfg.seed]
+    tasks = [t.strip() for t in cfg.tasks.split(",") if t.strip()] or config["trained_tasks"]
+    for t in tasks:
+        if t not in config["trained_tasks"]:
+            raise ValueError(f"--tasks: {t!r} is not a task of this checkpoint ({config['trained_tasks']})")
+    out = Path(cfg.out)
+    video_dir = out.parent / "videos" if cfg.save_videos else None
+    if cfg.instructions in ("synthetic", "corrupted"):
+        names = {"both": splits_for(config), "seen": ["seen"], "unseen": ["unseen"]}
+        if cfg.variations not in names:
+            raise ValueError(f"--variations {cfg.variations!r}: use seen, unseen or both")
+        splits = {}
+        envs = EnvPool(config)
+        try:
+            for split in names[cfg.variations]:
+                splits[split] = evaluate_policy(policy, config, split, cfg.episodes, seeds, cfg.instructions, tasks,
+                                                cfg.save_videos, video_dir, cfg.progress, envs)
+        finally:
+            envs.close()
+    elif cfg.instructions.endswith(".jsonl"):
+        rows = read_instruction_file(cfg.instructions, config["trained_tasks"])
+        splits = {"instructions": evaluate_instruction_file(policy, config, rows, cfg.episodes_per_instruction, seeds,
+                                                            cfg.save_videos, video_dir, cfg.progress)}
+    else:
+        raise ValueError(f"--instructions {cfg.instructions!r}: use synthetic, corrupted, or a FILE.jsonl")
+    results = package(Path(cfg.checkpoint), config, splits, cfg.instructions, seeds,
+                      cfg.episodes if not cfg.instructions.endswith(".jsonl") else cfg.episodes_per_instruction)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    train.write_json(out, results)
+    return results
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    train.add_dataclass_args(parser, EvalConfig)
+    cfg = dataclasses.replace(EvalConfig(), **train.given_args(parser.parse_args(argv), EvalConfig))
+    results = evaluate(cfg)
+    print(markdown_table(results))
+    print(f"results written to {cfg.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,165 @@
+"""evaluate.py: Wilson intervals, episode seeds, instruction files, the policy, the CLI's modes.
+
+Budget: about 120 s on 2 CPU cores (one tiny checkpoint, a handful of rollouts).
+"""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import demos
+import evaluate
+import sim
+import train
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    """A tiny push_buttons checkpoint (2 iterations) trained on variations 0 and 1."""
+    tmp = tmp_path_factory.mktemp("ckpt")
+    return train.main(["--preset", "tiny", "--task", "push_buttons", "--variations", "0,1", "--iterations", "2",
+                       "--data-root", str(tmp / "data"), "--out", str(tmp / "run"), "--eval-episodes", "0"])
+
+
+# --- statistics ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("k,n", [(0, 10), (3, 10), (5, 10), (10, 10), (1, 1), (47, 50), (80, 100), (0, 500)])
+def test_wilson_interval_equals_the_roots_of_the_score_test_quadratic(k, n):
+    """The Wilson interval is {p : (k/n - p)^2 <= z^2 p (1 - p) / n}: solve that quadratic."""
+    z, ph = evaluate.Z95, k / n
+    roots = np.sort(np.roots([1 + z * z / n, -(2 * ph + z * z / n), ph * ph]).real)
+    assert evaluate.wilson_interval(k, n) == pytest.approx(tuple(np.clip(roots, 0, 1)), abs=1e-9)
+
+
+def test_wilson_interval_published_values():
+    # Newcombe (1998), Table I: 0/10 -> (0, 0.2775); 5/10 -> (0.2366, 0.7634)
+    assert evaluate.wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert evaluate.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert evaluate.wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_stats_counts_failures_by_reason_and_mean_std_over_seeds():
+    eps = [{"task": "t", "success": s, "failure": f, "variation": 0, "seed_group": g, "seconds": 1.0, "steps": 2}
+           for s, f, g in [(True, None, 0), (False, "wrong_button", 0), (True, None, 1), (True, None, 1),
+                           (False, "max_steps", 0), (False, "wrong_button", 1)]]
+    st = evaluate.stats(eps)
+    assert (st["n_episodes"], st["successes"]) == (6, 3)
+    assert st["failures"] == {"max_steps": 1, "wrong_button": 2}
+    assert st["per_seed"] == pytest.approx([1 / 3, 2 / 3])
+    assert (st["mean"], st["std"]) == pytest.approx((0.5, 1 / 6))
+    assert st["episodes_per_minute"] == pytest.approx(60.0)
+
+
+def test_category_table_for_task_sets():
+    eps = [{"task": t, "success": s, "failure": None if s else "x", "variation": 0, "seed_group": 0,
+            "seconds": 1.0, "steps": 1} for t, s in [("push_buttons", True), ("push_buttons", False),
+                                                     ("reach_target", True), ("push_button", False)]]
+    split = evaluate.summarise(eps, ["push_buttons", "reach_target", "push_button"])
+    by_cat = {}
+    for t in ("push_buttons", "reach_target", "push_button"):
+        by_cat.setdefault(sim.TASKS[t].category, []).append(split["tasks"][t]["success_rate"])
+    assert {c: v["success_rate"] for c, v in split["categories"].items()} == \
+        pytest.approx({c: float(np.mean(v)) for c, v in by_cat.items()})
+    table = evaluate.markdown_table({"splits": {"seen": split}})
+    assert "Per category" in table and "| seen | all | 4 | 50.0 |" in table
+
+
+# --- episodes ------------------------------------------------------------------------------
+
+def test_evaluation_seeds_are_disjoint_from_every_demo_seed():
+    assert max(evaluate.eval_seed(999, evaluate.EVAL_SEED_STRIDE - 1), evaluate.eval_seed(0, 0)) < demos.DEMO_SEEDS[0]
+    assert not any(demos.is_demo_seed(evaluate.eval_seed(s, i)) for s in (0, 1, 999) for i in (0, 1, 999_999))
+    assert evaluate.eval_seed(1, 0) > evaluate.eval_seed(0, 999_999)  # seeds of different --seed never overlap
+    with pytest.raises(ValueError):
+        evaluate.eval_seed(1000, 0)
+
+
+def test_plan_covers_the_split_and_draws_instructions_of_the_variation():
+    config = {"variations": {"push_buttons": [0, 5, 12]}}
+    plan = evaluate.plan_episodes(config, "push_buttons", "seen", 6, seed=0, kind="synthetic")
+    assert sorted(p["variation"] for p in plan) == [0, 0, 5, 5, 12, 12]
+    for p in plan:
+        assert p["instruction"] in sim.instructions("push_buttons", sim.variation_spec("push_buttons", p["variation"]))
+    unseen = evaluate.plan_episodes(config, "push_buttons", "unseen", 4, seed=0, kind="corrupted")
+    test_ids = set(sim.variation_ids("push_buttons", "test"))
+    assert all(p["variation"] in test_ids for p in unseen)
+    assert all(p["instruction"] in sim.instructions("push_buttons", p["variation"], kind="corrupted") for p in unseen)
+
+
+@pytest.mark.parametrize("line,message", [
+    ('{"task": "push_buttons", "variation": {"buttons": ["red"]}, "instruction": "push red"', r"bad\.jsonl:2: not valid JSON"),
+    ('{"task": "push_buttons", "instruction": "push red"}', r"bad\.jsonl:2: missing key\(s\) \['variation'\]"),
+    ('{"task": "push_butons", "variation": {"buttons": ["red"]}, "instruction": "x"}', r"bad\.jsonl:2: unknown task 'push_butons'"),
+    ('{"task": "push_buttons", "variation": {"buttons": ["reddish"]}, "instruction": "x"}', r"bad\.jsonl:2: .*'reddish'"),
+    ('{"task": "tower", "variation": {"blocks": ["red"]}, "instruction": "x"}', r"bad\.jsonl:2: task 'tower' is not one"),
+    ('["push_buttons"]', r"bad\.jsonl:2: expected a JSON object"),
+])
+def test_instruction_file_errors_name_the_line_and_the_bad_value(tmp_path, line, message):
+    path = tmp_path / "bad.jsonl"
+    path.write_text('{"task": "push_buttons", "variation": {"buttons": ["red"]}, "instruction": "push red"}\n'
+                    + line + "\n")
+    with pytest.raises(ValueError, match=message):
+        evaluate.read_instruction_file(path, ["push_buttons"])
+
+
+# --- the policy ----------------------------------------------------------------------------
+
+def test_policy_incremental_rollout_equals_the_training_forward_on_a_demo(ckpt):
+    """load_policy + act() step by step (what evaluation and robot.py run) gives the outputs of
+    the full training forward on the same episode: same preprocessing, same history."""
+    config = json.loads((ckpt / "config.json").read_text())
+    policy = evaluate.load_policy(ckpt, "cpu")
+    ep = demos.load_episode(next(Path(config["data"]).glob("push_buttons/1/episode_*.npz")))
+    policy.reset(ep["instructions"][0])
+    actions, heat = [], []
+    for t in range(len(ep["action"])):
+        obs = {k: ep[k][t] for k in ("rgb", "pcd", "gripper_pose", "intrinsics", "extrinsics")}
+        actions.append(policy.act(obs))
+        heat.append(policy.last_heatmap)
+    raw = {k: torch.as_tensor(np.asarray(ep[k]))[None] for k in train.TrainEpisodes.KEYS if k != "step_mask"}
+    raw.update(step_mask=torch.ones(1, len(ep["action"]), dtype=torch.bool), task_id=torch.zeros(1, dtype=torch.long),
+               instruction=[ep["instructions"][0]], iteration=torch.zeros(1), slot=torch.zeros(1))
+    bank = train.InstructionBank(policy.text_encoder, torch.device("cpu"))
+    batch = train.training_batch(raw, bank, train.TrainConfig(), torch.device("cpu"), augment=False)
+    with torch.no_grad():
+        out = policy.model.eval()(batch)
+    actions = np.stack(actions)
+    assert np.allclose(actions[:, :3], out["position"][0].numpy(), atol=1e-5)
+    assert np.allclose(actions[:, 3:7], out["rotation"][0].numpy(), atol=1e-5)
+    assert np.array_equal(actions[:, 7], (out["gripper"][0] > 0.5).float().numpy())
+    assert np.allclose(np.stack(heat), out["heatmap"][0].numpy(), atol=1e-6)
+
+
+def test_policy_rejects_observations_from_other_cameras(ckpt):
+    policy = evaluate.load_policy(ckpt, "cpu")
+    policy.reset("push the red button")
+    obs = {"rgb": np.zeros((3, 32, 32, 3), np.uint8)}  # three cameras; the checkpoint has two
+    with pytest.raises(ValueError, match=r"cameras \['left_shoulder', 'right_shoulder'\]"):
+        policy.act(obs)
+
+
+# --- the CLI's modes ----------------------------------------------------------------------
+
+def test_instruction_file_mode_reports_every_instruction_with_its_line(ckpt, tmp_path):
+    path = tmp_path / "human.jsonl"
+    path.write_text("# human-written instructions\n"
+                    '{"task": "push_buttons", "variation": {"buttons": ["' + sim.variation_spec("push_buttons", 1)["buttons"][0]
+                    + '"]}, "instruction": "tap the button"}\n\n'
+                    '{"task": "push_buttons", "variation": {"buttons": ["maroon", "azure"]}, '
+                    '"instruction": "press the dark red one and then the light blue one"}\n')
+    res = evaluate.main(["--checkpoint", str(ckpt), "--instructions", str(path), "--episodes-per-instruction", "1",
+                         "--out", str(tmp_path / "r.json"), "--no-progress"])
+    rows = res["splits"]["instructions"]["instructions"]
+    assert [(r["line"], r["seen"], r["n_episodes"]) for r in rows] == [(2, True, 1), (4, False, 1)]
+    assert res["splits"]["instructions"]["overall"]["n_episodes"] == 2
+
+
+def test_mean_and_std_over_seeds(ckpt, tmp_path):
+    res = evaluate.main(["--checkpoint", str(ckpt), "--episodes", "1", "--seeds", "0,1",
+                         "--out", str(tmp_path / "r.json"), "--no-progress"])
+    st = res["splits"]["seen"]["tasks"]["push_buttons"]
+    assert st["n_episodes"] == 2 and len(st["per_seed"]) == 2
+    assert st["mean"] == pytest.approx(np.mean(st["per_seed"])) and res["seeds"] == [0, 1]
+    assert set(st) >= {"n_episodes", "successes", "success_rate", "ci95", "failures", "seconds"}

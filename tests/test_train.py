@@ -1,0 +1,286 @@
+"""train.py: CLI end to end, exact resume, checkpoints and their errors, augmentation geometry, DDP.
+
+Budget: about 120 s on 2 CPU cores. Every run uses the tiny preset on push_buttons variations 0
+and 1 (one button each, 2 macro-steps), generated once per module through train.py's own path.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import evaluate
+import model as hive
+import train
+
+REPO = Path(__file__).resolve().parent.parent
+TINY = ["--preset", "tiny", "--task", "push_buttons", "--variations", "0,1"]
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("data")
+
+
+def tiny_run(out: Path, data_root: Path, *extra: str) -> Path:
+    return train.main([*TINY, "--data-root", str(data_root), "--out", str(out), "--eval-episodes", "0", *extra])
+
+
+def weights(run: Path) -> dict[str, torch.Tensor]:
+    return train.load_checkpoint(run)[1]
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory, data_root) -> Path:
+    """4 iterations in one go (dropout and observation masking on: the RNG state matters)."""
+    return tiny_run(tmp_path_factory.mktemp("a") / "run", data_root)
+
+
+# --- the command line ----------------------------------------------------------------------
+
+def test_cli_end_to_end_tiny_preset_trains_saves_evaluates(tmp_path, data_root, capsys):
+    run = train.main([*TINY, "--data-root", str(data_root), "--out", str(tmp_path / "run"), "--eval-episodes", "2"])
+    config = json.loads((run / "config.json").read_text())
+    assert config["preset"] == "tiny" and config["trained_tasks"] == ["push_buttons"]
+    assert config["variations"] == {"push_buttons": [0, 1]}
+    assert config["text_encoder"]["name"] in ("clip", "minilm")  # what "auto" resolved to
+    assert json.loads((run / "checkpoint.json").read_text())["iteration"] == 4
+    lines = [json.loads(s) for s in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in lines] == [1, 2, 3, 4]
+    assert all(np.isfinite(r["loss"]) and r["it_per_s"] > 0 and r["peak_rss_mb"] > 0 for r in lines)
+    results = json.loads((run / "results.json").read_text())
+    assert set(results["splits"]) == {"seen", "unseen"}
+    for split in results["splits"].values():
+        st = split["tasks"]["push_buttons"]
+        assert st["n_episodes"] == 2 and sum(st["failures"].values()) == 2 - st["successes"]
+    assert "| seen | push_buttons | 2 |" in capsys.readouterr().out
+
+    # evaluate.py's CLI on the same checkpoint: unseen variations, corrupted instructions, a GIF
+    res_path = tmp_path / "eval" / "results.json"
+    res = evaluate.main(["--checkpoint", str(run), "--episodes", "2", "--variations", "unseen",
+                         "--instructions", "corrupted", "--save-videos", "1", "--out", str(res_path)])
+    assert json.loads(res_path.read_text()) == json.loads(json.dumps(res))
+    assert res["splits"]["unseen"]["tasks"]["push_buttons"]["n_episodes"] == 2
+    from PIL import Image
+    (gif,) = res["videos"]
+    with Image.open(gif) as im:
+        assert im.n_frames >= 2  # one frame per macro-step + the final observation
+
+
+def test_cli_help_lists_every_field_with_its_comment(capsys):
+    with pytest.raises(SystemExit):
+        train.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name, comment in train.field_comments(train.TrainConfig).items():
+        assert "--" + name.replace("_", "-") in text
+        assert " ".join(comment.split())[:40] in text
+
+
+def test_paper_preset_is_the_papers_recipe_and_paper_code_the_authors_optimiser():
+    p = train.TrainConfig.preset_config("paper")
+    assert (p.image_size, p.camera_list(), p.demos_per_variation, p.n_variations) == \
+        (128, ("left_shoulder", "right_shoulder", "wrist"), 100, 0)
+    assert (p.batch_size, p.iterations, p.optimizer, p.lr, p.schedule) == (32, 100_000, "adam", 5e-5, "constant")
+    c = train.TrainConfig.preset_config("paper_code")
+    assert (c.optimizer, c.lr, c.weight_decay) == ("adamw", 1e-3, 5e-4)
+    assert train.parse_args([]).preset == "quick"  # the command line's default
+
+
+def test_lr_schedule_warms_up_then_decays_to_zero():
+    cfg = train.TrainConfig(lr=1.0, warmup=10, iterations=110, schedule="cosine")
+    assert train.lr_at(0, cfg) == pytest.approx(0.1) and train.lr_at(9, cfg) == pytest.approx(1.0)
+    assert train.lr_at(60, cfg) == pytest.approx(0.5) and train.lr_at(110, cfg) == pytest.approx(0.0)
+    assert train.lr_at(60, train.TrainConfig(lr=1.0, warmup=10, iterations=110, schedule="linear")) == pytest.approx(0.5)
+
+
+# --- resume, finetuning, checkpoints -------------------------------------------------------
+
+def test_resume_continues_exactly_n_plus_n_equals_2n(tmp_path, data_root, run_a):
+    run_b = tiny_run(tmp_path / "b", data_root, "--stop-after", "2")
+    assert json.loads((run_b / "checkpoint.json").read_text())["iteration"] == 2
+    train.main(["--resume", str(run_b), "--eval-episodes", "0"])
+    wa, wb = weights(run_a), weights(run_b)
+    assert wa.keys() == wb.keys()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), "resumed weights differ from the uninterrupted run"
+    sa = torch.load(next(run_a.glob("train_state_*.pt")), weights_only=True)
+    sb = torch.load(next(run_b.glob("train_state_*.pt")), weights_only=True)
+    assert sa["iteration"] == sb["iteration"] == 4
+    assert all(torch.equal(sa["optimizer"]["state"][i]["exp_avg_sq"], sb["optimizer"]["state"][i]["exp_avg_sq"])
+               for i in sa["optimizer"]["state"])
+    # the metrics of the resumed half equal those of the uninterrupted run
+    la = [json.loads(s)["loss"] for s in (run_a / "metrics.jsonl").read_text().splitlines()]
+    lb = [json.loads(s)["loss"] for s in (run_b / "metrics.jsonl").read_text().splitlines()]
+    assert la == lb
+
+
+def test_resume_refuses_to_change_the_recipe(run_a):
+    with pytest.raises(ValueError, match="lr"):
+        train.resume_config(run_a, {"lr": 0.1})
+    assert train.resume_config(run_a, {"iterations": 10}).iterations == 10
+
+
+def test_init_from_starts_from_the_checkpoint_weights(tmp_path, data_root, run_a):
+    run = tiny_run(tmp_path / "ft", data_root, "--init-from", str(run_a), "--iterations", "1", "--lr", "0")
+    wa, wf = weights(run_a), weights(run)
+    assert all(torch.equal(wa[k], wf[k]) for k in wa)
+    assert json.loads((run / "config.json").read_text())["init_from"] == str(run_a)
+
+
+def test_checkpoint_round_trip_weights_optimiser_and_rng(tmp_path):
+    cfg = hive.ModelConfig(image_size=16, dim=8, heads=2, text_dim=4, n_tasks=2, max_steps=3)
+    net = hive.Hiveformer(cfg)
+    opt = torch.optim.AdamW(net.parameters())
+    batch = hive.dummy_batch(cfg, 2, 2, n_tokens=3)
+    hive.compute_loss(net(batch), batch, cfg)[0].backward()
+    opt.step()
+    rng = train.rng_state()
+    expected_draw = torch.rand(3)
+    config = {"model": cfg.to_dict()}
+    train.save_checkpoint(tmp_path, net, opt, 7, [rng], config)
+    loaded_config, w, state = train.load_checkpoint(tmp_path, with_train_state=True)
+    assert loaded_config == json.loads(json.dumps(config))
+    assert all(torch.equal(w[k], v) for k, v in net.state_dict().items())
+    opt2 = torch.optim.AdamW(hive.Hiveformer(cfg).parameters())
+    opt2.load_state_dict(state["optimizer"])
+    assert state["iteration"] == 7
+    assert all(torch.equal(opt2.state_dict()["state"][i]["exp_avg"], opt.state_dict()["state"][i]["exp_avg"])
+               for i in opt.state_dict()["state"])
+    train.set_rng_state(state["rng"][0])
+    assert torch.equal(torch.rand(3), expected_draw)
+    net2, _ = train.load_model(tmp_path)
+    assert all(torch.equal(a, b) for a, b in zip(net2.state_dict().values(), net.state_dict().values()))
+
+
+def test_truncated_or_corrupted_checkpoint_files_name_the_file(tmp_path, run_a):
+    import shutil
+    run = tmp_path / "copy"
+    shutil.copytree(run_a, run)
+    wfile = run / json.loads((run / "checkpoint.json").read_text())["weights"]["file"]
+    data = wfile.read_bytes()
+    wfile.write_bytes(data[: len(data) // 2])
+    with pytest.raises(train.CheckpointError, match=f"{wfile.name} is truncated"):
+        train.load_model(run)
+    wfile.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    with pytest.raises(train.CheckpointError, match=f"{wfile.name} is corrupted"):
+        train.load_model(run)
+    wfile.write_bytes(data)
+    text = (run / "config.json").read_text()
+    (run / "config.json").write_text(text[: len(text) // 2])
+    with pytest.raises(train.CheckpointError, match="config.json is not valid JSON"):
+        train.load_model(run)
+
+
+def test_config_that_does_not_match_the_weights_says_which_tensors(tmp_path, run_a):
+    import shutil
+    run = tmp_path / "copy"
+    shutil.copytree(run_a, run)
+    config = json.loads((run / "config.json").read_text())
+    config["model"]["dim"] = 32  # the weights were trained with dim=16
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(train.CheckpointError, match=r"instr_proj\.weight: config gives shape \(32, \d+\), weights have \(16,"):
+        train.load_model(run)
+
+
+# --- data order and augmentation -----------------------------------------------------------
+
+def test_episode_order_is_a_function_of_the_iteration_and_ddp_shards_partition_each_batch():
+    full = train.EpisodeOrder(10, 4, seed=3)
+    assert train.EpisodeOrder(10, 4, seed=3, start=5).batch(5) == full.batch(5)
+    stream = [idx for it in range(5) for (_, _, idx) in full.batch(it)]  # 20 = two epochs
+    assert sorted(stream[:10]) == list(range(10)) and sorted(stream[10:]) == list(range(10))
+    assert stream[:10] != stream[10:]  # a fresh permutation per epoch
+    for it in range(3):
+        shards = [train.EpisodeOrder(10, 4, 3, rank=r, world=2).batch(it) for r in range(2)]
+        assert sorted(shards[0] + shards[1]) == sorted(full.batch(it))
+        assert not set(shards[0]) & set(shards[1])
+    with pytest.raises(ValueError, match="not divisible"):
+        train.EpisodeOrder(10, 3, 0, world=2)
+
+
+def synthetic_camera(H: int = 32):
+    """A camera at the origin looking along +z at a slanted plane: pcd (1,1,1,3,H,W), intrinsics."""
+    f, c = 30.0, (H - 1) / 2
+    K = torch.tensor([[f, 0, c], [0, f, c], [0, 0, 1.0]])
+    v, u = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(H, dtype=torch.float32), indexing="ij")
+    z = 1.0 + 0.3 * u / H
+    pts = torch.stack([(u - c) / f * z, (v - c) / f * z, z])  # (3,H,W)
+    return pts.view(1, 1, 1, 3, H, H), K.view(1, 1, 1, 3, 3), torch.eye(4).view(1, 1, 1, 4, 4)
+
+
+@pytest.mark.parametrize("scale,x0,y0", [(1.25, 5, 2), (1.0, 0, 0), (0.8, -4, -2), (0.75, -8, 0)])
+def test_scale_crop_keeps_point_cloud_intrinsics_and_rgb_aligned(scale, x0, y0):
+    pcd, K, E = synthetic_camera()
+    H = pcd.shape[-1]
+    rgb = torch.zeros(1, 1, 1, 3, H, H)  # 0 = the padding value
+    a, b = 17, 12  # a bright pixel at column a, row b, and the gripper at that pixel's 3D point
+    rgb[..., b, a] = 1.0
+    s, ox, oy = torch.tensor([scale]), torch.tensor([x0]), torch.tensor([y0])
+    rgb2, pcd2, K2 = train.scale_crop(rgb, pcd, K, s, ox, oy)
+    # every resampled 3D point projects, with the new intrinsics, onto the pixel that holds it
+    pts = pcd2[0, 0, 0].reshape(3, -1)  # (3, H*W)
+    valid = pts[2] > 0  # zero padding outside the scaled image
+    uvw = K2[0, 0, 0] @ pts[:, valid]
+    cols = torch.arange(H).repeat(H)[valid].float()
+    rows = torch.arange(H).repeat_interleave(H)[valid].float()
+    assert valid.sum() > 0.5 * H * H * min(1, scale) ** 2
+    assert (uvw[0] / uvw[2] - cols).abs().max() <= 0.5 * scale + 1e-3  # nearest-neighbour resampling error
+    assert (uvw[1] / uvw[2] - rows).abs().max() <= 0.5 * scale + 1e-3
+    # the gripper map from the new intrinsics marks the pixel where the bright RGB pixel went
+    gmap = hive.gripper_map(pcd[0, 0, 0, :, b, a], K2[0, 0], E[0, 0], H, H)  # (K=1,1,H,W)
+    (r, c), = (gmap[0, 0] > 0).nonzero().tolist()
+    expect = (scale * (a + 0.5) - 0.5 - x0, scale * (b + 0.5) - 0.5 - y0)
+    assert abs(c - expect[0]) <= 0.5 + 1e-4 and abs(r - expect[1]) <= 0.5 + 1e-4
+    bright = rgb2[0, 0, 0, 0]
+    rr, cc = divmod(int(bright.argmax()), H)
+    assert abs(rr - r) <= 1 and abs(cc - c) <= 1
+
+
+def test_colour_jitter_identity_and_full_desaturation():
+    rgb = torch.rand(2, 1, 1, 3, 4, 4) * 2 - 1
+    one = torch.ones(2)
+    assert torch.allclose(train.color_jitter(rgb, one, one, one), rgb, atol=1e-6)
+    gray = train.color_jitter(rgb, one, one, torch.zeros(2))
+    assert torch.allclose(gray[:, :, :, 0], gray[:, :, :, 1], atol=1e-6)
+
+
+def test_one_set_of_augmentation_parameters_per_episode_shared_by_steps_and_cameras():
+    cfg = train.TrainConfig()
+    d1 = train.draw_augmentation(train.sample_rng(0, 5, 1, 1), cfg, 64, 64)
+    assert d1 == train.draw_augmentation(train.sample_rng(0, 5, 1, 1), cfg, 64, 64)  # a function of (seed, it, slot)
+    assert d1 != train.draw_augmentation(train.sample_rng(0, 5, 2, 1), cfg, 64, 64)
+    assert cfg.scale_min <= d1["scale"] <= cfg.scale_max
+    pcd, K, _ = synthetic_camera(16)
+    pcd = pcd.expand(1, 3, 2, 3, 16, 16)  # T=3 steps, K=2 cameras: all warped by the same map
+    _, out, _ = train.scale_crop(pcd.clone(), pcd.clone(), K.expand(1, 3, 2, 3, 3), torch.tensor([1.2]),
+                                 torch.tensor([2]), torch.tensor([1]))
+    assert all(torch.equal(out[0, t, k], out[0, 0, 0]) for t in range(3) for k in range(2))
+
+
+# --- DDP ---------------------------------------------------------------------------------
+
+def test_ddp_two_gloo_processes_equal_one_process_with_the_same_global_batch(tmp_path, data_root):
+    """torchrun --nproc_per_node=2 on CPU (gloo): each rank trains on half of every global batch;
+    without dropout and masking the averaged gradients equal the one-process run's."""
+    common = [*TINY, "--data-root", str(data_root), "--eval-episodes", "0", "--iterations", "2",
+              "--model-args", "dim=16,heads=2,dropout=0,mask_obs_prob=0"]
+    single = train.main([*common, "--out", str(tmp_path / "single")])
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                           str(REPO / "train.py"), *common, "--out", str(tmp_path / "ddp")],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "2 process(es)" in proc.stdout
+    # Same function (biases in front of a softmax have a zero true gradient, so Adam turns their float
+    # noise into +-lr steps that differ between runs and change nothing): compare the outputs.
+    (m1, _), (m2, _) = train.load_model(single), train.load_model(tmp_path / "ddp")
+    batch = hive.dummy_batch(m1.cfg, 2, 2, n_tokens=5)
+    with torch.no_grad():
+        o1, o2 = m1(batch), m2(batch)
+    for key in ("position", "rotation", "gripper", "heatmap"):
+        assert torch.allclose(o1[key], o2[key], atol=1e-4), key
+    w0 = weights(tmp_path / "ddp")
+    assert max((w0[k] - v).abs().max().item() for k, v in weights(single).items()) < 1e-2

@@ -1,0 +1,989 @@
+"""Behavioural cloning of Hiveformer: the paper's three settings from one command.
+
+Paper: Sec. 4.4 (losses, observation masking), Sec. 5.1 (setup: Adam 5e-5, batch 32 demos,
+100k iterations, RGB jitter + aligned random crop), Sec. 5.3 (multi-variation), appendix C.
+
+    python train.py --task push_buttons                       # quick preset: demos + train + eval
+    python train.py --task reach_target --preset paper        # single-task, the paper's recipe
+    python train.py --task-set 10tasks --preset paper         # multi-task (variation 0 of each)
+    python train.py --task push_buttons --model R5 --text-encoder onehot
+    python train.py --resume runs/push_buttons-quick-20250101-120000
+    python train.py --init-from runs/sim_model --data data/real_push_buttons --iterations 8000
+    torchrun --nproc_per_node=2 train.py --task push_buttons --preset paper
+    python train.py --help                                    # every field, with its comment
+
+A run folder (default runs/<task>-<preset>-<time>) holds:
+    config.json          everything needed to rebuild the model and the data (see `run_config`)
+    checkpoint.json      the newest checkpoint: iteration, files, their sizes and sha256
+    weights_<it>.safetensors, train_state_<it>.pt   weights; optimiser + RNG states + iteration
+    metrics.jsonl        one JSON object per logged iteration / evaluation
+    snapshots/iter_<it>/ checkpoints kept every --keep-every iterations (for learning curves)
+    results.json         the final evaluation (schema: evaluate.py)
+
+Design:
+- Data order, instruction choice and augmentation parameters are pure functions of
+  (seed, iteration, slot in the global batch) (`EpisodeOrder`, `sample_rng`), so `--resume`
+  only needs the iteration and the torch RNG state (dropout, observation masking) to continue
+  bit for bit, and DDP ranks see disjoint shards of the same global batch.
+- The point cloud and RGB are resampled together by one affine scale-and-crop per episode; the
+  gripper map is recomputed from the correspondingly transformed intrinsics, so it stays an
+  exact one-hot that is aligned with both (`augment`).
+- Checkpoints: safetensors weights, optimiser state through torch.save / torch.load(
+  weights_only=True), every file written to a temporary name and renamed; checkpoint.json is
+  renamed last and is the commit point.
+
+Deviations from the paper:
+- Gradient-norm clipping (5.0, as the authors' later re-implementation) in every preset; the
+  paper does not mention it.
+- The `quick` preset is a CPU recipe of ours (smaller images, fewer cameras/variations/demos,
+  higher learning rate with warm-up and decay); the `paper` preset is the paper's settings, and
+  `paper_code` the optimiser of the authors' released code (AdamW 1e-3, wd 5e-4).
+- Colour jitter is brightness/contrast/saturation only (no hue: hue jitter would change which
+  colour a button is, which the instruction refers to).
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # sim.py (through demos.py / evaluate.py) imports mujoco
+
+import argparse
+import dataclasses
+import datetime
+import hashlib
+import inspect
+import json
+import math
+import random
+import re
+import resource
+import subprocess
+import time
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as torch_dist
+import torch.nn.functional as F
+from safetensors import SafetensorError
+from safetensors.torch import load_file as load_safetensors
+from safetensors.torch import save_file as save_safetensors
+from tqdm import tqdm
+
+import demos
+import model as hive
+import sim
+
+REPO = Path(__file__).resolve().parent
+
+
+# ---------------------------------------------------------------------------------------------
+# Dataclass -> argparse (the help text of each option is the comment after its field)
+# ---------------------------------------------------------------------------------------------
+
+def field_comments(cls: type) -> dict[str, str]:
+    """The `# comment` that follows each field of a dataclass in its source."""
+    comments = {}
+    for line in inspect.getsource(cls).splitlines():
+        m = re.match(r"\s+(\w+)\s*:[^#]*#\s*(.+)$", line)
+        if m:
+            comments[m.group(1)] = m.group(2).strip()
+    return comments
+
+
+def add_dataclass_args(parser: argparse.ArgumentParser, cls: type) -> None:
+    """One --option per field (underscores -> dashes); default None = "not given on the command line"."""
+    hints = typing.get_type_hints(cls)
+    comments = field_comments(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f"{comments.get(f.name, '')} (default: {f.default!r})"
+        if hints[f.name] is bool:
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=help_)
+        else:
+            parser.add_argument(flag, dest=f.name, type=hints[f.name], default=None, help=help_)
+
+
+def given_args(ns: argparse.Namespace, cls: type) -> dict:
+    """The fields of `cls` that were given on the command line."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in vars(ns).items() if k in names and v is not None}
+
+
+def parse_overrides(text: str, cls: type) -> dict:
+    """"a=1,b=0.5,c=true" -> {"a": 1, "b": 0.5, "c": True}, typed by the dataclass `cls`."""
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        if "=" not in item:
+            raise ValueError(f"model override {item!r} is not of the form name=value")
+        key, value = (s.strip() for s in item.split("=", 1))
+        if key not in hints:
+            raise ValueError(f"unknown {cls.__name__} field {key!r}; known: {sorted(hints)}")
+        typ = hints[key]
+        if typ is bool:
+            if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                raise ValueError(f"{key}={value!r}: expected true or false")
+            out[key] = value.lower() in ("1", "true", "yes")
+        elif typ in (int, float, str):
+            out[key] = typ(value)
+        elif typing.get_origin(typ) is tuple:
+            out[key] = tuple(s for s in value.split("+") if s)  # tuples written a+b+c
+        else:
+            raise ValueError(f"{cls.__name__}.{key} has type {typ}, which cannot be set from the command line")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class TrainConfig:
+    # --- what to train on ---
+    task: str = "push_buttons"  # single task (ignored when --tasks, --task-set or --data is given)
+    tasks: str = ""  # comma list of tasks for one multi-task model, e.g. reach_target,push_button
+    task_set: str = ""  # a named task set of sim.TASK_SETS, e.g. 10tasks
+    data: str = ""  # train on this existing dataset folder (e.g. real-robot recordings) instead of generating demos
+    data_root: str = "data"  # where generated demos are cached (one sub-folder per image size and cameras)
+    variations: str = "train"  # training variations: "train" split, "all", or a comma list of ids
+    n_variations: int = 0  # keep N of those variations, evenly spaced over the list (0 = all of them)
+    demos_per_variation: int = 100  # demonstrations per variation (paper: 100)
+    demo_workers: int = 2  # worker processes for demo generation
+    image_size: int = 128  # square camera images, pixels (paper: 128)
+    cameras: str = "left_shoulder,right_shoulder,wrist"  # comma list of sim.CAMERAS (paper: all three)
+    # --- model ---
+    model: str = "hiveformer"  # ModelConfig preset of model.py: hiveformer, R1..R8, no_history, ...
+    model_args: str = ""  # ModelConfig overrides, e.g. "dim=32,dropout=0,cameras=wrist" (tuples as a+b)
+    text_encoder: str = "auto"  # clip | minilm | onehot | auto (the model preset's, else CLIP if available, else MiniLM)
+    # --- optimisation ---
+    iterations: int = 100_000  # optimiser steps (paper: 100k)
+    batch_size: int = 32  # episodes per step, summed over DDP ranks (paper: 32 demonstrations)
+    optimizer: str = "adam"  # adam (paper) | adamw (authors' code: no decay on biases and norms)
+    lr: float = 5e-5  # peak learning rate (paper: 5e-5 Adam; authors' code: 1e-3 AdamW)
+    weight_decay: float = 0.0  # decoupled weight decay for adamw, L2 for adam (authors' code: 5e-4)
+    beta2: float = 0.999  # Adam's second-moment decay (re-implementation: 0.98)
+    warmup: int = 0  # linear warm-up iterations
+    schedule: str = "constant"  # after warm-up: constant | linear (to 0) | cosine (to 0)
+    grad_clip: float = 5.0  # clip the global gradient norm to this (0 = off)
+    # --- augmentation (one set of parameters per episode) ---
+    augment: bool = True  # jitter RGB, random scale-and-crop of RGB, point cloud and gripper map
+    scale_min: float = 0.75  # smallest random scale (the authors': 0.75)
+    scale_max: float = 1.25  # largest random scale (the authors': 1.25)
+    jitter: float = 0.1  # brightness / contrast / saturation factors drawn in [1 - j, 1 + j]
+    # --- run ---
+    preset: str = "paper"  # recipe these values came from: tiny | quick | paper | paper_code
+    out: str = ""  # run folder (default runs/<task>-<preset>-<time>)
+    resume: str = ""  # continue this run folder exactly where it stopped
+    init_from: str = ""  # start from the weights of this run folder (finetuning)
+    seed: int = 0  # python / numpy / torch seed, data order and augmentation
+    device: str = "auto"  # auto (cuda, then mps, then cpu) | cpu | cuda | cuda:1 | mps
+    num_workers: int = 0  # DataLoader worker processes (0 = load in the training process)
+    cache_gb: float = 4.0  # decoded episodes kept in memory per loading process (GiB)
+    log_every: int = 20  # write a metrics line every N iterations
+    checkpoint_every: int = 1000  # write a checkpoint every N iterations (and at the end)
+    keep_every: int = 0  # also keep snapshots/iter_<N>/ every N iterations (0 = none)
+    stop_after: int = 0  # stop this invocation after N iterations (resume later); 0 = run to the end
+    eval_every: int = 0  # evaluate seen (and unseen) variations every N iterations (0 = only at the end)
+    eval_every_episodes: int = 20  # episodes per split for those periodic evaluations
+    eval_episodes: int = 100  # final evaluation episodes per task and split (0 = no final evaluation)
+    eval_videos: int = 0  # GIFs of the first N final-evaluation rollouts per task and split (runs/X/videos/)
+
+    @classmethod
+    def preset_config(cls, name: str, **overrides) -> "TrainConfig":
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; known: {sorted(PRESETS)}")
+        return dataclasses.replace(cls(), preset=name, **{**PRESETS[name], **overrides})
+
+    def camera_list(self) -> tuple[str, ...]:
+        return tuple(c.strip() for c in self.cameras.split(",") if c.strip())
+
+
+# The dataclass defaults are the paper's settings; presets override some of them.
+PRESETS: dict[str, dict] = {
+    "paper": dict(eval_episodes=500),  # the paper evaluates 500 episodes per task
+    # The optimiser of the authors' released code (REFERENCE.md section 2).
+    "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
+    # CPU recipe: <= 30 minutes on 2 cores for demos + training + evaluation of push_buttons.
+    "quick": dict(
+        image_size=64, n_variations=10, demos_per_variation=10,
+        iterations=2000, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
+        schedule="cosine", checkpoint_every=250, eval_episodes=50,
+    ),
+    # Seconds long: tests and notebooks.
+    "tiny": dict(
+        image_size=32, cameras="left_shoulder,right_shoulder", n_variations=2, demos_per_variation=2,
+        model_args="dim=16,heads=2", iterations=4, batch_size=2, lr=1e-3, log_every=1,
+        checkpoint_every=2, eval_episodes=2, demo_workers=1,
+    ),
+}
+
+# Fields that may change when a run is resumed (the rest must match the stored run). A new
+# --iterations also stretches a linear / cosine learning-rate schedule from that point on.
+RESUMABLE_OVERRIDES = {
+    "iterations", "stop_after", "checkpoint_every", "keep_every", "log_every", "eval_every",
+    "eval_every_episodes", "eval_episodes", "eval_videos", "device", "num_workers", "cache_gb", "resume",
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Process set-up: distributed, device, seeds, code version
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Dist:
+    rank: int = 0  # global rank of this process
+    world: int = 1  # number of processes
+    local_rank: int = 0  # rank on this machine (selects the GPU)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            torch_dist.barrier()
+
+    def broadcast(self, obj):
+        """rank 0's `obj` on every rank."""
+        if self.world == 1:
+            return obj
+        box = [obj]
+        torch_dist.broadcast_object_list(box, src=0)
+        return box[0]
+
+
+def choose_device(name: str, local_rank: int = 0) -> torch.device:
+    """auto: cuda, then mps, then cpu."""
+    if name == "auto":
+        if torch.cuda.is_available():
+            return torch.device("cuda", local_rank)
+        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+            return torch.device("mps")
+        return torch.device("cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"--device {name}: CUDA is not available on this machine")
+    return device
+
+
+def setup_distributed(device_name: str) -> tuple[Dist, torch.device]:
+    """Under torchrun (WORLD_SIZE > 1): one process per GPU with nccl, or CPU processes with gloo."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return Dist(), choose_device(device_name)
+    rank, local_rank = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    device = choose_device(device_name, local_rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    else:  # share the cores between the processes of this machine
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", world))))
+    if not torch_dist.is_initialized():
+        # long timeout: the other ranks wait while rank 0 generates demos or evaluates
+        torch_dist.init_process_group("nccl" if device.type == "cuda" else "gloo", timeout=datetime.timedelta(hours=3))
+    return Dist(rank, world, local_rank), device
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def sample_rng(seed: int, iteration: int, slot: int, stream: int) -> np.random.Generator:
+    """The random stream of one sample of one iteration: a pure function, so resuming and DDP
+    sharding reproduce it exactly. stream 0: instruction choice; 1: augmentation."""
+    return np.random.default_rng([seed, iteration, slot, stream])
+
+
+def code_version() -> str:
+    """git hash of the repository (with -dirty when it has uncommitted changes), or 'unknown'."""
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if sha.returncode != 0:
+        return "unknown"
+    return sha.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def peak_memory_mb(device: torch.device) -> dict:
+    """Peak resident memory of this process (and of the GPU, when used), MiB."""
+    out = {"peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    if device.type == "cuda":
+        out["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks and data
+# ---------------------------------------------------------------------------------------------
+
+def resolve_tasks(cfg: TrainConfig) -> list[str]:
+    """--data (its tasks) > --task-set > --tasks > --task, checked by demos.resolve_tasks."""
+    if cfg.data:
+        root = Path(cfg.data)
+        tasks = sorted(p.parent.name for p in root.glob("*/metadata.json"))
+        if not tasks:
+            raise FileNotFoundError(f"--data {root}: no <task>/metadata.json inside (a dataset written by demos.py)")
+        return tasks
+    return demos.resolve_tasks(cfg.tasks or cfg.task, cfg.task_set)
+
+
+def training_variations(cfg: TrainConfig, tasks: list[str]) -> dict[str, list[int]]:
+    """Variation ids per task. Multi-task runs use variation 0 of each task (paper Sec. 5.2)
+    unless --variations names others; multi-variation runs the training split."""
+    out = {}
+    for task in tasks:
+        spec = "0" if len(tasks) > 1 and cfg.variations == "train" else cfg.variations
+        ids = demos.resolve_variations(task, spec)
+        if 0 < cfg.n_variations < len(ids):  # evenly spaced: keeps the split's mix of 1/2/3-colour variations
+            ids = [ids[int(i)] for i in np.linspace(0, len(ids) - 1, cfg.n_variations).round()]
+        out[task] = ids
+    return out
+
+
+def default_data_root(cfg: TrainConfig) -> Path:
+    """Generated demos are cached per image size and camera list, so presets never mix."""
+    return Path(cfg.data_root) / f"{cfg.image_size}px_{'+'.join(cfg.camera_list())}"
+
+
+def prepare_data(cfg: TrainConfig, tasks: list[str], dist: Dist) -> tuple[Path, dict[str, list[int]]]:
+    """Generate (or reuse) the demonstrations on rank 0; return the dataset root and the
+    variations per task. With --data, every variation on disk is used."""
+    if cfg.data:
+        root = Path(cfg.data)
+        variations = {t: sorted(int(v) for v in json.loads((root / t / "metadata.json").read_text())["variations"])
+                      for t in tasks}
+        return root, variations
+    root = default_data_root(cfg)
+    variations = training_variations(cfg, tasks)
+    if dist.main:
+        for task in tasks:
+            demos.generate(task, variations[task], cfg.demos_per_variation, out=root, image_size=cfg.image_size,
+                           cameras=cfg.camera_list(), workers=cfg.demo_workers)
+    dist.barrier()
+    return root, variations
+
+
+class EpisodeOrder:
+    """Which episodes iteration i trains on, as a pure function of (seed, i).
+
+    Batch i holds positions [i*B, (i+1)*B) of an endless stream made of one seeded permutation
+    of the dataset per epoch, so the position in the data order *is* the iteration and a resumed
+    run replays exactly the same order. Under DDP each rank takes the slots rank, rank+world, ...
+    of every global batch (like DistributedSampler), so the ranks' shards are disjoint.
+    Yields lists of (iteration, slot, episode index).
+    """
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0, rank: int = 0, world: int = 1):
+        if batch_size % world:
+            raise ValueError(f"batch size {batch_size} is not divisible by the {world} DDP processes")
+        self.n, self.batch_size, self.seed, self.start, self.rank, self.world = n, batch_size, seed, start, rank, world
+        self._epoch, self._perm = -1, None
+
+    def permutation(self, epoch: int) -> np.ndarray:
+        if epoch != self._epoch:
+            self._epoch, self._perm = epoch, np.random.default_rng([self.seed, epoch, 7]).permutation(self.n)
+        return self._perm
+
+    def batch(self, it: int) -> list[tuple[int, int, int]]:
+        out = []
+        for slot in range(self.rank, self.batch_size, self.world):
+            epoch, k = divmod(it * self.batch_size + slot, self.n)
+            out.append((it, slot, int(self.permutation(epoch)[k])))
+        return out
+
+    def __iter__(self):
+        it = self.start
+        while True:
+            yield self.batch(it)
+            it += 1
+
+
+class TrainEpisodes(torch.utils.data.Dataset):
+    """demos.EpisodeDataset (padded whole episodes, decoded-episode cache) + the per-sample
+    instruction choice. Item (it, slot, idx) -> the episode's tensors (rgb (T,K,H,W,3) uint8,
+    pcd (T,K,H,W,3), gripper_pose (T,7), intrinsics, extrinsics, action (T,8), step_mask (T,),
+    task_id (the model's task index)), `instruction` (one of the variation's, drawn from the
+    sample's stream) and `iteration`, `slot` (the key of its augmentation stream)."""
+
+    KEYS = ("rgb", "pcd", "gripper_pose", "intrinsics", "extrinsics", "action", "step_mask")
+
+    def __init__(self, root: Path, variations: dict[str, list[int]], task_ids: dict[str, int], seed: int,
+                 episodes_per_variation: int | None, max_steps: int, cache_gb: float):
+        self.episodes = demos.EpisodeDataset(root, list(variations), variations=variations, max_steps=max_steps,
+                                             episodes_per_variation=episodes_per_variation,
+                                             cache_bytes=int(cache_gb * 2**30))
+        if len(self.episodes) == 0:
+            raise ValueError(f"no episodes under {root} for variations {variations}")
+        self.task_ids, self.seed = task_ids, seed
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __getitem__(self, key: tuple[int, int, int]) -> dict:
+        it, slot, idx = key
+        ep = self.episodes[idx]
+        item = {k: ep[k] for k in self.KEYS}
+        item["task_id"] = torch.tensor(self.task_ids[ep["task"]])
+        choices = ep["instructions"]
+        item["instruction"] = choices[int(sample_rng(self.seed, it, slot, 0).integers(len(choices)))]
+        item["iteration"], item["slot"] = torch.tensor(it), torch.tensor(slot)
+        return item
+
+
+# ---------------------------------------------------------------------------------------------
+# Preprocessing: observations -> the model's batch (shared with evaluate.py)
+# ---------------------------------------------------------------------------------------------
+
+class InstructionBank:
+    """Frozen text features, computed once per distinct instruction (the encoder is frozen)."""
+
+    def __init__(self, encoder, device: torch.device):
+        self.encoder, self.device = encoder, device
+        self._feats: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def add(self, texts: list[str]) -> None:
+        new = sorted({t for t in texts if t not in self._feats})
+        if new:
+            feats, mask = self.encoder.encode(new)  # (N,L,D), (N,L)
+            for t, f, m in zip(new, torch.as_tensor(feats), torch.as_tensor(mask)):
+                self._feats[t] = (f.float().to(self.device), m.bool().to(self.device))
+
+    def batch(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B,L,D) features and (B,L) mask, padded to the longest instruction of the batch."""
+        self.add(texts)
+        pairs = [self._feats[t] for t in texts]
+        L = max(f.shape[0] for f, _ in pairs)
+        feats = torch.stack([F.pad(f, (0, 0, 0, L - f.shape[0])) for f, _ in pairs])  # (B,L,D)
+        mask = torch.stack([F.pad(m, (0, L - m.shape[0])) for _, m in pairs])  # (B,L)
+        return feats, mask
+
+
+def rgb_to_unit(rgb_uint8: torch.Tensor) -> torch.Tensor:
+    """uint8 [0, 255] -> float [-1, 1], as the authors' code."""
+    return rgb_uint8.float() / 127.5 - 1.0
+
+
+def draw_augmentation(rng: np.random.Generator, cfg: TrainConfig, H: int, W: int) -> dict:
+    """One episode's augmentation: a scale s, a crop offset (x0, y0) in scaled pixels (negative =
+    padding) and the three colour factors."""
+    s = float(rng.uniform(cfg.scale_min, cfg.scale_max))
+    offsets = []
+    for size in (W, H):
+        extra = int(round(s * size)) - size  # > 0: crop inside the scaled image; < 0: pad around it
+        offsets.append(int(rng.integers(min(0, extra), max(0, extra) + 1)))
+    j = cfg.jitter
+    b, c, sat = (float(rng.uniform(1 - j, 1 + j)) for _ in range(3))
+    return {"scale": s, "x0": offsets[0], "y0": offsets[1], "brightness": b, "contrast": c, "saturation": sat}
+
+
+def color_jitter(rgb: torch.Tensor, b: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """rgb (B,T,K,3,H,W) in [-1,1]; per-episode factors (B,). Brightness, contrast, saturation."""
+    x = (rgb + 1) / 2  # [0, 1]
+    shape = (-1, 1, 1, 1, 1, 1)
+    x = x * b.view(shape)
+    gray = (0.299 * x[:, :, :, 0] + 0.587 * x[:, :, :, 1] + 0.114 * x[:, :, :, 2]).unsqueeze(3)  # (B,T,K,1,H,W)
+    x = (x - gray.mean(dim=(-2, -1), keepdim=True)) * c.view(shape) + gray.mean(dim=(-2, -1), keepdim=True)
+    gray = (0.299 * x[:, :, :, 0] + 0.587 * x[:, :, :, 1] + 0.114 * x[:, :, :, 2]).unsqueeze(3)
+    x = (x - gray) * s.view(shape) + gray
+    return x.clamp(0, 1) * 2 - 1
+
+
+def scale_crop(rgb: torch.Tensor, pcd: torch.Tensor, intrinsics: torch.Tensor, scale: torch.Tensor,
+               x0: torch.Tensor, y0: torch.Tensor):
+    """Resample RGB (bilinear) and point cloud (nearest: no invented 3D points) of each episode by
+    the same affine map, and transform the intrinsics so that projections match the new pixels.
+
+    Output pixel index j samples the input at continuous coordinate (j + 0.5 + x0) / s (pixel
+    centres at index + 0.5); with pixel index = fx X/Z + cx this gives fx' = s fx and
+    cx' = s (cx + 0.5) - 0.5 - x0. rgb, pcd (B,T,K,3,H,W); intrinsics (B,T,K,3,3); scale, x0, y0 (B,).
+    """
+    B, T, K, C, H, W = rgb.shape
+    dev = rgb.device
+    j = torch.arange(W, device=dev, dtype=torch.float32)
+    i = torch.arange(H, device=dev, dtype=torch.float32)
+    s = scale.view(B, 1).float()
+    u = (j.view(1, W) + 0.5 + x0.view(B, 1)) / s  # (B,W) input continuous x
+    v = (i.view(1, H) + 0.5 + y0.view(B, 1)) / s  # (B,H) input continuous y
+    grid = torch.stack([(2 * u / W - 1).view(B, 1, W).expand(B, H, W),
+                        (2 * v / H - 1).view(B, H, 1).expand(B, H, W)], dim=-1)  # (B,H,W,2)
+
+    def warp(x: torch.Tensor, mode: str) -> torch.Tensor:
+        flat = x.reshape(B, T * K * C, H, W)  # (B, T*K*C, H, W)
+        return F.grid_sample(flat, grid, mode=mode, padding_mode="zeros", align_corners=False).view(B, T, K, C, H, W)
+
+    A = torch.zeros(B, 3, 3, device=dev)
+    A[:, 0, 0] = A[:, 1, 1] = s.view(B)
+    A[:, 0, 2] = 0.5 * (s.view(B) - 1) - x0.float()
+    A[:, 1, 2] = 0.5 * (s.view(B) - 1) - y0.float()
+    A[:, 2, 2] = 1
+    intr = A.view(B, 1, 1, 3, 3) @ intrinsics  # (B,T,K,3,3)
+    return warp(rgb, "bilinear"), warp(pcd, "nearest"), intr
+
+
+def model_inputs(rgb_uint8: torch.Tensor, pcd: torch.Tensor, gripper_pose: torch.Tensor, intrinsics: torch.Tensor,
+                 extrinsics: torch.Tensor, aug: dict | None = None) -> dict:
+    """Camera data (B,T,K,...) -> the model's visual inputs: rgb in [-1,1] (B,T,K,3,H,W), pcd
+    (B,T,K,3,H,W), gripper_map (B,T,K,1,H,W) from the gripper position and the (augmented)
+    cameras. `aug`: per-episode tensors (B,) scale, x0, y0, brightness, contrast, saturation."""
+    H, W = rgb_uint8.shape[-2:]
+    rgb = rgb_to_unit(rgb_uint8)
+    if aug is not None:
+        rgb = color_jitter(rgb, aug["brightness"], aug["contrast"], aug["saturation"])
+        rgb, pcd, intrinsics = scale_crop(rgb, pcd, intrinsics, aug["scale"], aug["x0"], aug["y0"])
+    gmap = hive.gripper_map(gripper_pose[..., :3], intrinsics, extrinsics, H, W)  # (B,T,K,1,H,W)
+    return {"rgb": rgb, "pcd": pcd, "gripper_map": gmap}
+
+
+def training_batch(raw: dict, bank: InstructionBank, cfg: TrainConfig, device: torch.device, augment: bool) -> dict:
+    """A collated batch of episodes -> the model's batch on `device` (augmented when training).
+    Steps after the longest real episode of the batch are dropped (they are all padding)."""
+    T = int(raw["step_mask"].sum(1).max())
+    cut = lambda k: raw[k][:, :T].to(device, non_blocking=True)
+    rgb = cut("rgb").permute(0, 1, 2, 5, 3, 4)  # (B,T,K,H,W,3) -> (B,T,K,3,H,W)
+    pcd = cut("pcd").float().permute(0, 1, 2, 5, 3, 4)  # (B,T,K,3,H,W)
+    aug = None
+    if augment:
+        H, W = rgb.shape[-2:]
+        draws = [draw_augmentation(sample_rng(cfg.seed, int(it), int(slot), 1), cfg, H, W)
+                 for it, slot in zip(raw["iteration"].tolist(), raw["slot"].tolist())]
+        aug = {k: torch.tensor([d[k] for d in draws], device=device) for k in draws[0]}
+    batch = model_inputs(rgb, pcd, cut("gripper_pose"), cut("intrinsics"), cut("extrinsics"), aug)
+    batch["instr"], batch["instr_mask"] = bank.batch(raw["instruction"])
+    batch.update(step_mask=cut("step_mask"), action=cut("action"), task_id=raw["task_id"].to(device))
+    return batch
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------------------------
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used: missing, truncated, corrupted, or not matching its config."""
+
+
+def atomic_write(path: Path, write) -> None:
+    """write(tmp_path), then rename over `path`: readers never see a partial file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_json(path: Path, obj) -> None:
+    atomic_write(path, lambda p: Path(p).write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n"))
+
+
+def read_json(path: Path, what: str) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{what}: {path} does not exist")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{what}: {path} is not valid JSON (truncated or corrupted?): {e}") from None
+
+
+def file_record(path: Path) -> dict:
+    data = Path(path).read_bytes()
+    return {"file": Path(path).name, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def verify_file(folder: Path, record: dict) -> Path:
+    """The file of a checkpoint.json record, after checking that it is complete and intact."""
+    path = Path(folder) / record["file"]
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} is missing")
+    size = path.stat().st_size
+    if size != record["bytes"]:
+        raise CheckpointError(f"checkpoint file {path} is truncated or altered: {size} bytes, "
+                              f"checkpoint.json expects {record['bytes']}")
+    if hashlib.sha256(path.read_bytes()).hexdigest() != record["sha256"]:
+        raise CheckpointError(f"checkpoint file {path} is corrupted: its sha256 differs from checkpoint.json")
+    return path
+
+
+def rng_state() -> dict:
+    """RNG states of this process (weights_only-loadable types only)."""
+    np_state = np.random.get_state()
+    return {
+        "python": random.getstate(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(tuple(s if not isinstance(s, list) else tuple(s) for s in state["python"]))
+    np_state = state["numpy"]
+    np.random.set_state((np_state[0], np_state[1].numpy().astype(np.uint32), *np_state[2:]))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(folder: Path, net: torch.nn.Module, optimizer: torch.optim.Optimizer | None,
+                    iteration: int, rng_states: list[dict] | None, config: dict) -> None:
+    """Weights (safetensors) + training state (torch.save of tensors and plain types) + config.json;
+    checkpoint.json is renamed last, so a kill at any point leaves the previous checkpoint usable."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / "config.json").exists():
+        write_json(folder / "config.json", config)
+    weights = folder / f"weights_{iteration:08d}.safetensors"
+    tensors = {k: v.detach().cpu().clone().contiguous() for k, v in net.state_dict().items()}
+    atomic_write(weights, lambda p: save_safetensors(tensors, str(p), metadata={"iteration": str(iteration)}))
+    pointer = {"iteration": iteration, "weights": file_record(weights)}
+    if optimizer is not None:
+        state = folder / f"train_state_{iteration:08d}.pt"
+        atomic_write(state, lambda p: torch.save({"iteration": iteration, "optimizer": optimizer.state_dict(),
+                                                  "rng": rng_states}, p))
+        pointer["train_state"] = file_record(state)
+    write_json(folder / "checkpoint.json", pointer)
+    keep = {pointer["weights"]["file"], pointer.get("train_state", {}).get("file")}
+    for old in list(folder.glob("weights_*.safetensors")) + list(folder.glob("train_state_*.pt")):
+        if old.name not in keep:
+            old.unlink()
+
+
+def check_state_dict(net: torch.nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
+    """Raise CheckpointError naming every tensor where the config's model and the weights differ."""
+    own = net.state_dict()
+    problems = [f"missing in the weights: {k}" for k in own if k not in state]
+    problems += [f"not in the model the config describes: {k}" for k in state if k not in own]
+    problems += [f"{k}: config gives shape {tuple(own[k].shape)}, weights have {tuple(v.shape)}"
+                 for k, v in state.items() if k in own and own[k].shape != v.shape]
+    if problems:
+        shown = "\n  ".join(problems[:20]) + (f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else "")
+        raise CheckpointError(f"{source}: the weights do not match the model described by config.json:\n  {shown}")
+
+
+def load_checkpoint(folder: Path, with_train_state: bool = False) -> tuple[dict, dict, dict | None]:
+    """(config, weights, train_state or None) of a run or snapshot folder, every file verified."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointError(f"checkpoint folder {folder} does not exist")
+    config = read_json(folder / "config.json", "checkpoint config")
+    pointer = read_json(folder / "checkpoint.json", "checkpoint pointer")
+    weights_path = verify_file(folder, pointer["weights"])
+    try:
+        weights = load_safetensors(str(weights_path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"checkpoint file {weights_path} cannot be read: {e}") from None
+    train_state = None
+    if with_train_state:
+        if "train_state" not in pointer:
+            raise CheckpointError(f"{folder} has no training state (a snapshot?); it can be used with --init-from")
+        state_path = verify_file(folder, pointer["train_state"])
+        try:
+            train_state = torch.load(state_path, map_location="cpu", weights_only=True)
+        except Exception as e:  # torch raises several types for bad archives
+            raise CheckpointError(f"checkpoint file {state_path} cannot be read: {e}") from None
+    return config, weights, train_state
+
+
+def build_model(config: dict) -> torch.nn.Module:
+    """The network a config.json describes (ModelConfig fields under "model")."""
+    try:
+        return hive.Hiveformer(hive.ModelConfig.from_dict(config["model"]))
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"config.json: its model config cannot be built by this model.py: {e}") from None
+
+
+def load_model(folder: Path, device: torch.device | str = "cpu") -> tuple[torch.nn.Module, dict]:
+    """(model in eval mode, config) from a run or snapshot folder, every file verified."""
+    config, weights, _ = load_checkpoint(folder)
+    net = build_model(config)
+    check_state_dict(net, weights, str(folder))
+    net.load_state_dict(weights)
+    return net.to(device).eval(), config
+
+
+def encoder_from_config(config: dict):
+    """The text encoder a checkpoint was trained with (model.TextEncoder.state() in config.json).
+    A MiniLM/CLIP folder recorded on another machine falls back to the package / hub copy."""
+    state = dict(config["text_encoder"])
+    if not os.path.isdir(str(state.get("source"))):
+        state["source"] = None
+    return hive.TextEncoder.from_state(state)
+
+
+def make_text_encoder(name: str, model_preset: str, variations: dict[str, list[int]]):
+    """The frozen text encoder of a new run. name 'auto' defers to the model preset's encoder
+    (e.g. --model onehot), then to model.TextEncoder's auto (CLIP if available, else MiniLM).
+    onehot: one class per training (task, variation), its instructions mapped to it; others -> 0s."""
+    if name == "auto":
+        name = hive.ModelConfig.preset(model_preset).text_encoder
+    if name != "onehot":
+        return hive.TextEncoder(name)
+    vocab, n = {}, 0
+    for task, ids in variations.items():
+        for v in ids:
+            for text in sim.instructions(task, sim.variation_spec(task, v)):
+                vocab[text] = n
+            n += 1
+    return hive.TextEncoder("onehot", vocabulary=vocab)
+
+
+# ---------------------------------------------------------------------------------------------
+# Optimiser and schedule
+# ---------------------------------------------------------------------------------------------
+
+def make_optimizer(net: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    decay = [p for p in net.parameters() if p.requires_grad and p.dim() > 1]
+    no_decay = [p for p in net.parameters() if p.requires_grad and p.dim() <= 1]  # biases, norms, embeddings' gains
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if cfg.optimizer == "adam":
+        return torch.optim.Adam(groups, lr=cfg.lr, betas=(0.9, cfg.beta2))
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, cfg.beta2))
+    raise ValueError(f"unknown optimizer {cfg.optimizer!r}; known: adam, adamw")
+
+
+def lr_at(it: int, cfg: TrainConfig) -> float:
+    """Learning rate of iteration `it`: linear warm-up, then constant / linear / cosine decay."""
+    if cfg.warmup and it < cfg.warmup:
+        return cfg.lr * (it + 1) / cfg.warmup
+    frac = (it - cfg.warmup) / max(1, cfg.iterations - cfg.warmup)
+    if cfg.schedule == "constant":
+        return cfg.lr
+    if cfg.schedule == "linear":
+        return cfg.lr * max(0.0, 1 - frac)
+    if cfg.schedule == "cosine":
+        return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, frac)))
+    raise ValueError(f"unknown schedule {cfg.schedule!r}; known: constant, linear, cosine")
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+
+def run_name(cfg: TrainConfig, tasks: list[str]) -> str:
+    if cfg.data:
+        name = Path(cfg.data).name
+    elif cfg.task_set:
+        name = cfg.task_set
+    elif len(tasks) <= 3:
+        name = "+".join(tasks)
+    else:
+        name = f"{len(tasks)}tasks"
+    return f"{name}-{cfg.preset}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+
+
+def model_config_for(cfg: TrainConfig, tasks: list[str], encoder, cameras: tuple[str, ...], image_size: int):
+    """ModelConfig preset + what the data and the text encoder impose + --model-args overrides."""
+    preset = hive.ModelConfig.preset(cfg.model)
+    data_fields = dict(image_size=image_size, batch_cameras=cameras, text_encoder=encoder.name, text_dim=encoder.dim,
+                       n_tasks=len(tasks), max_steps=max(sim.TASKS[t].max_steps for t in tasks))
+    if preset.cameras == hive.ModelConfig().cameras:  # the preset does not choose its own views (one_view does)
+        data_fields["cameras"] = cameras
+    return hive.ModelConfig.preset(cfg.model, **{**data_fields, **parse_overrides(cfg.model_args, hive.ModelConfig)})
+
+
+def log_line(path: Path, record: dict) -> None:
+    with open(path, "a") as fh:
+        fh.write(json.dumps(record) + "\n")
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Train (or resume) one run; returns its folder. Rank 0 evaluates the final checkpoint."""
+    dist, device = setup_distributed(cfg.device)
+    seed_everything(cfg.seed + dist.rank)
+    resumed = load_checkpoint(Path(cfg.resume), with_train_state=True) if cfg.resume else None
+    init = load_checkpoint(Path(cfg.init_from)) if cfg.init_from and not resumed else None
+    base = resumed or init  # (config, weights, train_state): where the architecture comes from
+
+    # --- tasks, data, run folder ---
+    tasks = resolve_tasks(cfg)
+    model_tasks = base[0]["tasks"] if base else tasks
+    missing = [t for t in tasks if t not in model_tasks]
+    if missing:
+        raise ValueError(f"{cfg.resume or cfg.init_from}: tasks {missing} are not among the checkpoint's {model_tasks}")
+    if cfg.resume:
+        run_dir = Path(cfg.resume)
+    else:
+        run_dir = Path(cfg.out) if cfg.out else Path("runs") / dist.broadcast(run_name(cfg, tasks))
+    root, variations = prepare_data(cfg, tasks, dist)
+    max_steps = max(sim.TASKS[t].max_steps if t in sim.TASKS else 0 for t in model_tasks)
+    if base:
+        max_steps = int(base[0]["model"]["max_steps"])
+    data = TrainEpisodes(root, variations, {t: model_tasks.index(t) for t in tasks}, cfg.seed,
+                         None if cfg.data else cfg.demos_per_variation, max_steps, cfg.cache_gb)
+
+    # --- what the data looks like: cameras and image size, identical for every task ---
+    looks = {(tuple(m["cameras"]), tuple(m["image_size"])) for m in data.episodes.meta.values()}
+    if len(looks) != 1:
+        raise ValueError(f"the datasets under {root} disagree on cameras / image size: {sorted(looks)}")
+    (cameras, (H, W)), = looks
+    if H != W:
+        raise ValueError(f"{root}: images are {H}x{W}; the model needs square images")
+
+    # --- text encoder and model config (a checkpoint's when resuming or finetuning) ---
+    if base:
+        config = dict(base[0])
+        encoder = encoder_from_config(config)
+        if (list(cameras), H) != (list(config["model"]["batch_cameras"]), config["model"]["image_size"]):
+            raise ValueError(f"{cfg.resume or cfg.init_from} was trained on cameras {config['model']['batch_cameras']} "
+                             f"at {config['model']['image_size']} px; the data under {root} has {list(cameras)} at {H} px")
+    else:
+        encoder = make_text_encoder(cfg.text_encoder, cfg.model, variations)
+        config = {"model": model_config_for(cfg, tasks, encoder, cameras, H).to_dict(),
+                  "text_encoder": encoder.state(), "tasks": tasks}
+    bank = InstructionBank(encoder, device)
+    bank.add([s for t in tasks for v in variations[t] for s in data.episodes.instructions(t, v)])
+    config.update(
+        trained_tasks=tasks, variations=variations, image_size=int(H), cameras=list(cameras),
+        preset=cfg.preset, code_version=code_version(), data=str(root), demo_seed_range=list(demos.DEMO_SEEDS),
+        train=dataclasses.asdict(cfg), init_from=cfg.init_from or config.get("init_from"),
+    )
+    net = build_model(config).to(device)
+    if base:
+        check_state_dict(net, base[1], cfg.resume or cfg.init_from)
+        net.load_state_dict(base[1])
+    optimizer = make_optimizer(net, cfg)
+    start = 0
+    if resumed:
+        state = resumed[2]
+        try:
+            optimizer.load_state_dict(state["optimizer"])
+        except (ValueError, KeyError) as e:
+            raise CheckpointError(f"{run_dir}: the optimiser state does not match the model and optimiser: {e}") from None
+        start = int(state["iteration"])
+        if len(state["rng"]) != dist.world:
+            raise CheckpointError(f"{run_dir} was saved by {len(state['rng'])} processes; resume it with as many "
+                                  f"(got {dist.world})")
+        set_rng_state(state["rng"][dist.rank])
+    ddp = net
+    if dist.world > 1:
+        ddp = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    if dist.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(run_dir / "config.json", config)
+        print(f"run {run_dir}: tasks {tasks}, {len(data)} episodes, text encoder {config['text_encoder']}, "
+              f"{sum(p.numel() for p in net.parameters()):,} parameters, device {device}, {dist.world} process(es), "
+              f"iterations {start} -> {cfg.iterations}")
+
+    # --- the loop ---
+    order = EpisodeOrder(len(data), cfg.batch_size, cfg.seed, start, dist.rank, dist.world)
+    loader = iter(torch.utils.data.DataLoader(  # its own generator: creating it leaves the global RNG untouched
+        data, batch_sampler=order, collate_fn=demos.collate_episodes, num_workers=cfg.num_workers,
+        persistent_workers=cfg.num_workers > 0, generator=torch.Generator().manual_seed(cfg.seed)))
+    end = min(cfg.iterations, start + cfg.stop_after) if cfg.stop_after else cfg.iterations
+    bar = tqdm(total=cfg.iterations, initial=start, disable=not dist.main, desc="train", dynamic_ncols=True)
+    metrics = run_dir / "metrics.jsonl"
+    window, t_window, t_train = [], time.perf_counter(), 0.0
+    it = start
+    net.train()
+    while it < end:
+        t0 = time.perf_counter()
+        batch = training_batch(next(loader), bank, cfg, device, augment=cfg.augment)
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(it, cfg)
+        out = ddp(batch)
+        loss, parts = hive.compute_loss(out, batch, net.cfg)  # Eq. (8)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
+        optimizer.step()
+        it += 1
+        t_train += time.perf_counter() - t0
+        window.append({"loss": loss.item(), **{k: float(v) for k, v in parts.items()}, "grad_norm": float(grad_norm)})
+        bar.update(1)
+        if it % cfg.log_every == 0 or it == end:
+            record = {"iteration": it, "lr": lr_at(it - 1, cfg),
+                      **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
+                      "it_per_s": len(window) / max(time.perf_counter() - t_window, 1e-9),
+                      "train_seconds": round(t_train, 2), **peak_memory_mb(device)}
+            bar.set_postfix(loss=f"{record['loss']:.4f}")
+            if dist.main:
+                log_line(metrics, record)
+            window, t_window = [], time.perf_counter()
+        if it % cfg.checkpoint_every == 0 or it == end or (cfg.keep_every and it % cfg.keep_every == 0):
+            checkpoint(run_dir, net, optimizer, it, config, cfg, dist)
+        if cfg.eval_every and it % cfg.eval_every == 0 and it < cfg.iterations:
+            if dist.main:
+                periodic_eval(net, config, encoder, cfg, it, metrics, device)
+            dist.barrier()
+            net.train()
+            t_window = time.perf_counter()
+    bar.close()
+
+    if dist.main and it >= cfg.iterations and cfg.eval_episodes > 0:  # the other ranks are done
+        import evaluate  # evaluate.py imports this module: import it only here
+        results = evaluate.evaluate_run(run_dir, episodes=cfg.eval_episodes, seed=cfg.seed, device=str(device),
+                                        save_videos=cfg.eval_videos)
+        print(evaluate.markdown_table(results))
+        print(f"results written to {run_dir / 'results.json'}")
+    return run_dir
+
+
+def checkpoint(run_dir: Path, net, optimizer, it: int, config: dict, cfg: TrainConfig, dist: Dist) -> None:
+    """Gather every rank's RNG state; rank 0 writes the checkpoint (and a snapshot when due)."""
+    rngs = [rng_state()]
+    if dist.world > 1:
+        rngs = [None] * dist.world
+        torch_dist.all_gather_object(rngs, rng_state())
+    if dist.main:
+        save_checkpoint(run_dir, net, optimizer, it, rngs, config)
+        if cfg.keep_every and it % cfg.keep_every == 0:
+            save_checkpoint(run_dir / "snapshots" / f"iter_{it:08d}", net, None, it, None, config)
+
+
+def periodic_eval(net, config: dict, encoder, cfg: TrainConfig, it: int, metrics: Path, device) -> None:
+    """A few episodes per split with the in-memory model, logged for the learning curve."""
+    import evaluate
+    policy = evaluate.Policy(net, config, encoder, device)
+    record = {"iteration": it, "eval": {}}
+    for split in evaluate.splits_for(config):
+        res = evaluate.evaluate_policy(policy, config, split, cfg.eval_every_episodes, [cfg.seed], progress=False)
+        o = res["overall"]
+        record["eval"][split] = {k: o[k] for k in ("success_rate", "n_episodes", "ci95", "episodes_per_minute")}
+    log_line(metrics, record)
+    tqdm.write(f"iteration {it}: " + ", ".join(f"{s} {r['success_rate']:.0%}" for s, r in record["eval"].items()))
+
+
+def resume_config(run_dir: str | Path, overrides: dict | None = None) -> TrainConfig:
+    """The stored TrainConfig of a run, with the few fields that may change on resume."""
+    overrides = dict(overrides or {})
+    bad = sorted(set(overrides) - RESUMABLE_OVERRIDES)
+    if bad:
+        raise ValueError(f"--resume {run_dir}: {bad} cannot change when resuming (the run's stored values are used); "
+                         f"only {sorted(RESUMABLE_OVERRIDES - {'resume'})} can")
+    stored = read_json(Path(run_dir) / "config.json", "--resume")["train"]
+    return TrainConfig(**{**stored, **overrides, "resume": str(run_dir)})
+
+
+def parse_args(argv: list[str] | None = None) -> TrainConfig:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    add_dataclass_args(parser, TrainConfig)
+    given = given_args(parser.parse_args(argv), TrainConfig)
+    if given.get("resume"):
+        return resume_config(given["resume"], given)
+    return TrainConfig.preset_config(given.pop("preset", "quick"), **given)  # the CLI's default preset: quick
+
+
+def main(argv: list[str] | None = None) -> Path:
+    cfg = parse_args(argv)
+    try:
+        return train(cfg)
+    finally:
+        if torch_dist.is_initialized():
+            torch_dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

@@ -4,49 +4,60 @@ Hiveformer is trained by behavioural cloning on successful demonstrations (paper
 short sequence of macro-steps (Sec. 3: "key turning points in action trajectories where the gripper
 changes its state or velocities of joints are close to zero"). This module
 
-* drives a scripted expert per task of `sim.TASKS`: it reads the privileged simulator state
-  (`env.privileged()`) and emits the task's macro-steps (approach / press / grasp / lift / place)
-  through `env.step`, as RLBench's waypoint demos do (Sec. 5.1: 100 demos per task, 100 training
-  variations for push_buttons and tower);
-* implements RLBench's keyframe rule, `keyframes(gripper_open, joint_velocities)`, which turns a dense
-  recording (a 10 Hz real-robot trajectory, or the sim's per-tick `--dense` recording) into
-  macro-steps (REFERENCE.md section 3);
+* drives a scripted expert per task of `sim.TASKS` (registry `EXPERTS`): it reads the privileged
+  simulator state (`env.privileged()`) and emits the task's macro-steps through `env.step`, as
+  RLBench's waypoint demos do (Sec. 5.1: 100 demos per task; 100 training variations for
+  push_buttons and tower). Macro-steps per episode: reach_target 1 (onto the target);
+  push_button 2 (above, press); push_buttons 3 per button minus 1 (above, press, back up; 2/5/8);
+  tower 6 per cube minus 1 (above at travel height, grasp, up, over the target, place + open,
+  up; 5/11/17);
+* implements RLBench's keyframe rule, `keyframes(gripper_open, joint_velocities)` (REFERENCE.md
+  section 3), which turns a dense recording (a 10 Hz real-robot trajectory, or the sim's 20 Hz
+  `--dense` recording) into keyframes, and `macro_steps()`, which also merges the runs of
+  keyframes a move-then-gripper step leaves at one pose, so that it recovers the expert's steps;
 * stores one compressed, atomically written `.npz` per episode and loads them back for training
-  (`load_episode`, `EpisodeDataset`).
+  (`load_episode`, `EpisodeDataset`, `collate_episodes`); `generate()` is the idempotent,
+  resumable, parallel producer that train.py calls.
 
 Commands
     python demos.py --task push_buttons --variations train --episodes-per-variation 10 --workers 2 --out data/
-    python demos.py --task-set 10tasks --episodes-per-variation 100 --out data/
+    python demos.py --task reach_target,push_button --episodes-per-variation 100 --out data/
+    python demos.py --task-set 10tasks --episodes-per-variation 100 --out data/   # once sim has all 10
     python demos.py --task tower --variations 0,3,7 --verify          # generate, then replay every episode
     python demos.py --task push_buttons --dense --episodes-per-variation 2  # also store per-tick states
     python demos.py --expert-table --episodes 100                      # success table of every expert
 
 Dataset layout (`out` = the dataset root, e.g. data/)
-    <out>/<task>/metadata.json                    task, settings, variation specs + instructions, seeds
+    <out>/<task>/metadata.json                    task, settings, code version, variation specs,
+                                                  instructions, per-episode seeds, discarded attempts
     <out>/<task>/<variation id>/episode_<n>.npz   one episode: T macro-steps
 An episode file holds, for t = 1..T, the observation o_t seen before the t-th action and that action
-(the target a_{t+1} of the paper's notation): `rgb` (T,K,H,W,3) uint8, `pcd` (T,K,H,W,3) float32,
-`depth` (T,K,H,W) float32, `gripper_pose` (T,7), `gripper_open` (T,),
-`joint_positions` (T,6), `intrinsics` (T,K,3,3), `extrinsics` (T,K,4,4), `action` (T,8), and a JSON
-member `meta` (task, variation id and spec, seed, instructions, image size, cameras, code version).
+(the target a_{t+1} of the paper's notation): `rgb` (T,K,H,W,3) uint8, `depth` (T,K,H,W) float32,
+`gripper_pose` (T,7), `gripper_open` (T,), `joint_positions` (T,6), `intrinsics` (T,K,3,3),
+`extrinsics` (T,K,4,4), `action` (T,8), and a JSON member `meta` (task, variation id and spec, seed,
+attempt, instructions, image size, cameras, code version). load_episode adds `pcd` (T,K,H,W,3)
+float32, recomputed from depth + intrinsics + extrinsics (pcd_from_depth; <= 2.4e-7 m from the
+sim's own point cloud, tested) unless the file stores it explicitly.
 With --dense it also holds `dense_gripper_open` (N,), `dense_joint_velocities` (N,6),
 `dense_gripper_pose` (N,7), `dense_joint_positions` (N,6) and `dense_step_end` (T,): frame 0 is the
-initial state, then one frame per control tick; `dense_step_end[t]` is the last frame of macro-step t.
+initial state, then one frame per 20 Hz control tick; `dense_step_end[t]` is the last frame of step t.
 
 Seeds. Episode n of variation v is produced from the seed sequence
     demo_seed(v, n, attempt) = 1_000_000_000 + 1_000_000 * v + 100 * n + attempt,  attempt = 0, 1, ...
 (v < 1000, n < 10_000, attempt < 100): an attempt whose expert fails is discarded, counted, and
-retried with the next attempt. All demo seeds lie in [1e9, 2e9) (`DEMO_SEEDS`); evaluation uses
-seeds below 1e9 (`is_demo_seed` lets evaluate.py assert it). The sequence depends only on (v, n), so
-the dataset is identical for any number of workers and across resumed runs.
+retried with the next attempt. All demo seeds lie in [1e9, 2e9) (`DEMO_SEEDS`); evaluation must use
+seeds outside it (`is_demo_seed` lets evaluate.py assert it). The sequence depends only on (v, n), so
+the dataset is identical for any number of workers and across resumed runs (tested).
 
 Deviations from the paper
 * RLBench's demos come from its waypoint scripts + motion planner; ours from hand-written experts on
-  the MuJoCo analogue tasks of sim.py. Both produce macro-steps directly; `keyframes()` is used for
-  dense recordings (robot.py, `--dense`).
+  the MuJoCo analogue tasks of sim.py. Both produce macro-steps directly; keyframes() /
+  macro_steps() are for dense recordings (robot.py, `--dense`).
 * keyframes(): RLBench's code reads frames i-2, i-1 with Python's negative indexing, so for i < 2 it
   compares against the *end* of the episode; we clamp to frame 0 (frames before the start are the
-  start). Gripper values are binarised at 0.5 (RLBench's are already 0/1).
+  start). Gripper values are binarised at 0.5 (RLBench's are already 0/1). macro_steps() is ours.
+* The point cloud is stored as the depth it is computed from (6x smaller files); RLBench stores
+  depth images too and computes point clouds from them.
 * Files: the standard .npz format (np.load reads it), written by our own small zip writer only to
   choose the deflate level (ZLIB_LEVEL) and a sorted member order. Checked: np.savez_compressed does
   not embed the current time (Python's zipfile stamps entries opened by name 1980-01-01), and neither
@@ -87,7 +98,7 @@ except ImportError:  # Windows: no lock (a single generator per dataset is then 
 REPO = Path(__file__).resolve().parent
 EPISODE_FORMAT = 1  # bump when the episode file layout changes
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed zip timestamp: identical episodes -> identical bytes
-ZLIB_LEVEL = 1  # deflate level: 1 is ~3x faster than 6 on float point clouds for ~5% more bytes
+ZLIB_LEVEL = 6  # deflate level (zlib's default): 14% smaller than 1 for +0.06 s per 8-step 128x128 episode
 
 
 def _sim():
@@ -229,15 +240,16 @@ def pcd_from_depth(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.nda
     -> (..., H, W, 3) float32 (computed in float64)."""
     z = np.asarray(depth, np.float64)  # (...,H,W)
     k = np.asarray(intrinsics, np.float64)[..., None, None, :, :]  # (...,1,1,3,3)
-    e = np.asarray(extrinsics, np.float64)
+    e = np.asarray(extrinsics, np.float64)[..., None, None, :, :]  # (...,1,1,4,4)
     h, w = z.shape[-2:]
     u = np.arange(w, dtype=np.float64)  # (W,) pixel column
     v = np.arange(h, dtype=np.float64)[:, None]  # (H,1) pixel row
-    x = (u - k[..., 0, 2]) / k[..., 0, 0] * z  # (...,H,W)
+    x = (u - k[..., 0, 2]) / k[..., 0, 0] * z  # (...,H,W) camera frame
     y = (v - k[..., 1, 2]) / k[..., 1, 1] * z  # (...,H,W)
-    cam = np.stack([x, y, z], axis=-1)  # (...,H,W,3) camera frame
-    world = np.einsum("...ij,...hwj->...hwi", e[..., :3, :3], cam) + e[..., None, None, :3, 3]
-    return world.astype(np.float32)  # (...,H,W,3)
+    world = np.empty(z.shape + (3,), np.float32)  # (...,H,W,3)
+    for i in range(3):  # row i of [R | t] applied to (x, y, z, 1)
+        world[..., i] = e[..., i, 0] * x + e[..., i, 1] * y + e[..., i, 2] * z + e[..., i, 3]
+    return world
 
 
 PCD_TOL = 1e-5  # metres: a stored pcd this close to pcd_from_depth(depth, ...) is not stored
@@ -535,13 +547,16 @@ def dense_trajectory(rollout: Rollout) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """Git commit of this repository (+ '+dirty' if demos.py or sim.py differ from it), or 'unknown'."""
+    """The git commit that last changed the code that makes the data (demos.py, sim.py), plus
+    '+dirty' when either differs from it; 'unknown' without git. Commits to other files do not
+    change it, so regenerated episodes stay byte-identical."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
     try:
-        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
-                                text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(REPO), "status", "--porcelain", "--", "demos.py", "sim.py"],
-                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
-        return commit + ("+dirty" if dirty else "")
+        commit = git("log", "-1", "--format=%H", "--", "demos.py", "sim.py")
+        dirty = git("status", "--porcelain", "--", "demos.py", "sim.py")
+        return (commit or "uncommitted") + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 

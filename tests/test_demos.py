@@ -155,6 +155,28 @@ def test_keyframes_clamp_differs_from_rlbench_wraparound_only_at_start():
     assert keyframes_literal(g, vel, before_start="wrap") == [2, 9, 11]
 
 
+def test_macro_steps_merges_keyframes_at_one_pose():
+    # a move-then-close step: the arm stops at frame 6 (gripper open), the gripper closes at 9,
+    # the arm is still at rest at 11 (3 raw keyframes at one pose); then a move to a new pose.
+    n = 20
+    vel = np.ones((n, 6))
+    vel[:3] = 0.0
+    vel[6:13] = 0.0
+    g = np.ones(n)
+    g[9:] = 0.0
+    pose = np.zeros((n, 7))
+    pose[:, 6] = 1.0  # identity quaternion (xyzw)
+    pose[:, 0] = np.r_[np.linspace(0, 0.3, 7), np.full(6, 0.3), np.linspace(0.3, 0.5, 7)]
+    pose[10, 0] += 0.002  # 2 mm jitter within the run
+    pose[11, 3:] = [0, 0, np.sin(np.radians(0.5)), np.cos(np.radians(0.5))]  # 1 degree turn
+    assert demos.keyframes(g, vel) == [6, 9, 11, 19]
+    assert demos.macro_steps(g, vel, pose) == [11, 19]
+    pose[11, 0] += 0.01  # 1 cm away: a distinct step
+    assert demos.macro_steps(g, vel, pose) == [9, 11, 19]
+    with pytest.raises(ValueError, match="gripper_pose"):
+        demos.macro_steps(g, vel, pose[:, :3])
+
+
 # ----------------------------------------------------------------------------------------------
 # Episode files
 # ----------------------------------------------------------------------------------------------
@@ -363,6 +385,7 @@ def test_stored_episode_equals_a_fresh_rollout_and_replays(dataset):
 
 def test_same_seed_gives_byte_identical_episode_file(dataset, tmp_path):
     v = dataset["variations"][1]
+    demos._ENVS.clear()  # a fresh simulator, as in another process
     demos.generate("push_buttons", [v], 1, tmp_path, image_size=SIZE, progress=False)
     a = (dataset["root"] / "push_buttons" / str(v) / "episode_0.npz").read_bytes()
     b = (tmp_path / "push_buttons" / str(v) / "episode_0.npz").read_bytes()

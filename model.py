@@ -139,8 +139,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.cameras={self.cameras}: not among batch_cameras={self.batch_cameras}")
         if self.dim % self.heads:
             raise ValueError(f"ModelConfig.dim={self.dim} is not divisible by heads={self.heads}")
-        if self.attention == "cross" and not (self.use_instruction or self.attend_current or self.history):
-            raise ValueError("cross-attention needs a context: use_instruction, history or attend_current")
+        if self.attention == "cross" and not (self.use_instruction or self.attend_current):
+            raise ValueError("cross-attention at step 0 needs a context: use_instruction or attend_current")
         if not 0.0 <= self.mask_obs_prob < 1.0:
             raise ValueError(f"ModelConfig.mask_obs_prob={self.mask_obs_prob}: expected 0 <= p < 1")
 
@@ -174,6 +174,10 @@ class ModelConfig:
         if bad:
             raise ValueError(f"unknown ModelConfig field(s) {bad}")
         return cls(**{**table[name], **overrides})
+
+    def with_encoder(self, encoder: "TextEncoder") -> "ModelConfig":
+        """The same config with the text encoder actually loaded (its name and feature width)."""
+        return dataclasses.replace(self, text_encoder=encoder.name, text_dim=encoder.dim)
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -764,8 +768,7 @@ class Hiveformer(nn.Module):
 
     # -- incremental inference
     @torch.no_grad()
-    def new_cache(self, instr: torch.Tensor | None = None, instr_mask: torch.Tensor | None = None,
-                  batch_size: int | None = None) -> InferenceCache:
+    def new_cache(self, instr: torch.Tensor | None = None, instr_mask: torch.Tensor | None = None) -> InferenceCache:
         """Start B rollouts: instr (B,L,D_text), instr_mask (B,L) (ignored without instruction)."""
         if not self.cfg.use_instruction:
             return InferenceCache(None, None, None, past=[None] * max(1, len(self.layers)))
@@ -834,7 +837,9 @@ def _unpick(v: torch.Tensor, valid: torch.Tensor, B: int, T: int, all_valid: boo
 
 def expected_position(heat: torch.Tensor, pcd: torch.Tensor) -> torch.Tensor:
     """Eq. (7): p^e = sum_{k,h,w} B_{k,h,w} P_{k,h,w}; heat (...,K,H,W), pcd (...,K,3,H,W) -> (...,3)."""
-    return torch.einsum("...khw,...kchw->...c", heat, pcd)
+    *lead, K, H, W = heat.shape
+    per_view = pcd.reshape(*lead, K, 3, H * W) @ heat.reshape(*lead, K, H * W, 1)  # (...,K,3,1): sum_{h,w} B P
+    return per_view.sum(-3).squeeze(-1)  # (...,3): + sum over k
 
 
 # ----------------------------------------------------------------------------- loss, Eq. (8)

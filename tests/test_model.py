@@ -320,6 +320,7 @@ def test_incremental_step_equals_full_forward(name, kw):
 def test_policy_helper_acts_from_simulator_style_observations():
     enc = M.TextEncoder("onehot", vocabulary=["push the red button", "push the blue button"])
     net, cfg = make("onehot", text_dim=enc.dim)
+    assert ModelConfig().with_encoder(enc) == ModelConfig(text_encoder="onehot", text_dim=2)
     pol = M.HiveformerPolicy(net, enc)
     rng = np.random.default_rng(0)
     K = 3
@@ -494,23 +495,26 @@ def test_text_encoder_onehot_unknown_instruction_is_all_zeros():
 # ----------------------------------------------------------------------------- learning
 @pytest.mark.slow
 def test_tiny_overfit_loss_falls_by_90_percent_within_200_steps():
-    """Two episodes at 32x32 (64x64 with HIVEFORMER_FULL=1): the loss must fall by 90%."""
+    """Two episodes at 32x32 (64x64 with HIVEFORMER_FULL=1): within 200 AdamW steps the loss falls by
+    90% and the predicted positions come within 2 cm of the targets."""
     size = 64 if os.environ.get("HIVEFORMER_FULL") == "1" else S
     torch.manual_seed(0)
     cfg = ModelConfig(image_size=size, n_tasks=2, max_steps=8, mask_obs_prob=0.1)
     net = Hiveformer(cfg).train()
     b = dummy_batch(cfg, 2, 3, seed=5)
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3)
-    losses = []
+    losses, errors = [], []
     for it in range(200):
-        loss, _ = compute_loss(net(b), b, cfg)
+        loss, metrics = compute_loss(net(b), b, cfg)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
-        if np.mean(losses[-5:]) < 0.1 * np.mean(losses[:5]):
+        errors.append(metrics["position_error_m"])
+        if np.mean(losses[-5:]) < 0.1 * np.mean(losses[:5]) and np.mean(errors[-5:]) < 0.02:
             break
     assert np.mean(losses[-5:]) < 0.1 * np.mean(losses[:5]), (losses[:5], losses[-5:])
+    assert np.mean(errors[-5:]) < 0.02, errors[-5:]
 
 
 def test_cli_summary_prints_parameter_count():

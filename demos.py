@@ -810,8 +810,10 @@ def verify_episode(path: str | Path) -> dict[str, Any]:
     Returns {"success": bool, "failure": str|None, "identical_obs": bool (every stored rgb and
     depth image equals the replayed one bit for bit)}."""
     ep = load_episode(path)
+    # same record_dense as the recording: sim.py renders kinematics one physics step stale unless
+    # record_dense refreshed them (a ~1e-7 m difference, but not bit-identical images)
     env = _sim().make(ep["task"], image_size=tuple(ep["image_size"]), cameras=tuple(ep["cameras"]),
-                      render_depth=True, record_dense=False)
+                      render_depth=True, record_dense=bool(ep.get("dense", False)))
     obs, info = env.reset(seed=int(ep["seed"]), options={"variation": int(ep["variation"])})
     identical = True
     for t, action in enumerate(ep["action"]):
@@ -1003,7 +1005,7 @@ class DemoConfig:
     episodes_per_variation: int = _f(10, "successful episodes to store per variation")
     workers: int = _f(1, "parallel worker processes (each with its own simulator)")
     out: str = _f("data", "dataset root: <out>/<task>/<variation>/episode_<n>.npz")
-    image_size: int = _f(128, "square camera image size in pixels")
+    image_size: int = _f(128, "square camera image size in pixels (--expert-table: at most 32)")
     cameras: str = _f("left_shoulder,right_shoulder,wrist", "comma-separated camera names")
     dense: bool = _f(False, "also store the per-tick trajectory (for keyframe discovery)")
     verify: bool = _f(False, "after generating, replay every requested episode and check success")
@@ -1026,6 +1028,13 @@ def parse_args(argv: Sequence[str] | None = None) -> DemoConfig:
 
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = parse_args(argv)
+    try:
+        run(cfg)
+    except (ValueError, FileNotFoundError, RuntimeError) as e:  # bad input, dead worker: one clear line
+        sys.exit(f"demos.py: error: {e}")
+
+
+def run(cfg: DemoConfig) -> None:
     if cfg.expert_table:
         tasks = (resolve_tasks(cfg.task, cfg.task_set) if (cfg.task or cfg.task_set)
                  else [t for t in _sim().TASKS if t in EXPERTS])

@@ -454,6 +454,8 @@ def test_dense_recording_keyframes_recover_expert_macro_steps(tmp_path):
             assert len(merged) == len(ends), (task, list(ends), keys, merged)
             for k, e in zip(merged, ends):
                 assert abs(k - e) <= 4 and same(k, e), (task, list(ends), merged)
+        if task == "push_buttons":  # a dense episode replays too (in a record_dense env)
+            assert demos.verify_episode(path)["identical_obs"]
 
 
 def _children(pid):

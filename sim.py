@@ -430,6 +430,9 @@ class Env:
         extr = np.zeros((K, 4, 4), np.float64)
         if self._gl is None:
             raise RuntimeError("env is closed")
+        # Refresh positions from qpos so that what is rendered does not depend on record_dense.
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
         self._gl.make_current()
         self._cam.fixedcamid = self.cam_ids[0]
         mujoco.mjv_updateScene(m, d, self._vopt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)

@@ -65,7 +65,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -245,7 +244,7 @@ def prepare_observations(rgb, pcd, gripper_pose, intrinsics, extrinsics) -> dict
     pcd = torch.as_tensor(np.asarray(pcd), dtype=torch.float32)
     H, W = rgb.shape[-3], rgb.shape[-2]
     return {
-        "rgb": rgb.movedim(-1, -3).float().div_(127.5).sub_(1.0),  # (...,K,3,H,W) in [-1,1]
+        "rgb": rgb.movedim(-1, -3).to(torch.float32) / 127.5 - 1.0,  # 0..255 -> (...,K,3,H,W) in [-1,1]
         "pcd": pcd.movedim(-1, -3).contiguous(),  # (...,K,3,H,W)
         "gripper_map": gripper_map(torch.as_tensor(np.asarray(gripper_pose))[..., :3], intrinsics, extrinsics, H, W),
     }
@@ -973,9 +972,9 @@ def bench(cfg: ModelConfig, batch_size: int = 8, steps: int = 6, repeats: int = 
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--preset", default="hiveformer", help="hiveformer, R1..R8, no_history, one_view, ...")
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--preset", default="hiveformer", help="hiveformer (= R8), R1..R7, no_history, one_view, "
+                        "no_instruction, instr_avg, no_type_instr, no_type_embeddings, clip, minilm, onehot")
     parser.add_argument("--camera", default="wrist", help="camera of the one_view preset")
     parser.add_argument("--bench", action="store_true", help="time a training step at the authors' shapes")
     parser.add_argument("--summary", action="store_true", help="print the config and parameters per part")
@@ -983,21 +982,28 @@ def main():
     parser.add_argument("--steps", type=int, default=6, help="bench: steps per episode")
     parser.add_argument("--repeats", type=int, default=5, help="bench: timed steps (after one warm-up)")
     parser.add_argument("--threads", type=int, default=2, help="bench: torch threads")
+    import inspect
+    notes = {}  # field name -> its comment in the dataclass, as the --help text
+    for line in inspect.getsource(ModelConfig).splitlines():
+        if "  # " in line and ": " in line and " = " in line:
+            notes[line.split(":")[0].strip()] = line.split("  # ", 1)[1]
     for f in dataclasses.fields(ModelConfig):  # every config field as an override, --dim 128 ...
-        flag = "--" + f.name.replace("_", "-")
+        flag, kw = "--" + f.name.replace("_", "-"), dict(default=None, help=f"{notes.get(f.name, '')} [default: {f.default}]")
         if isinstance(f.default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
         elif isinstance(f.default, tuple):
-            parser.add_argument(flag, nargs="+", default=None)
+            parser.add_argument(flag, nargs="+", **kw)
         else:
-            parser.add_argument(flag, type=type(f.default), default=None)
+            parser.add_argument(flag, type=type(f.default), **kw)
     args = parser.parse_args()
     overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(ModelConfig) if getattr(args, f.name) is not None}
     cfg = ModelConfig.preset(args.preset, camera=args.camera, **overrides)
     if args.bench:
+        load0 = os.getloadavg()[0]
         r = bench(cfg, args.batch_size, args.steps, args.repeats, args.threads)
         print(f"preset={args.preset} B={args.batch_size} T={args.steps} K={len(cfg.cameras)} "
-              f"{cfg.image_size}x{cfg.image_size} threads={args.threads}")
+              f"{cfg.image_size}x{cfg.image_size} threads={args.threads}  (1-min load average "
+              f"{load0:.1f} -> {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs: other jobs inflate the times)")
         print(f"train step (fwd+loss+bwd+AdamW): median {r['step_s']:.3f} s  (forward {r['forward_s']:.3f} s; "
               f"runs {r['all_steps_s']})")
         print(f"CPU time per step (all threads): median {r['cpu_s']:.3f} s")

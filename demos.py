@@ -455,6 +455,213 @@ def tower_expert(env, rng):
             yield act(above_tower, q, OPEN)
 
 
+# --- the single-variation tabletop tasks (sim.py: pick_and_lift ... turn_tap) --------------------
+def heading(quat_xyzw: Sequence[float]) -> float:
+    """Rotation about world z of an upright body's x axis, in (-pi, pi]."""
+    x, y, z, w = quat_xyzw
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def half_turn(yaw: float) -> float:
+    """yaw reduced modulo 180 degrees to [-90, 90): a parallel gripper is the same turned by 180."""
+    return (yaw + math.pi / 2) % math.pi - math.pi / 2
+
+
+def forward_yaw(yaw: float) -> np.ndarray:
+    """xyzw quaternion of the gripper pointing horizontally along (cos yaw, sin yaw, 0), fingers
+    closing horizontally, tilted up by 90 deg from the down pose: q = Rz(yaw) * Ry(-90 deg) * DOWN.
+    (The same pose rolled by 180 deg is 180 deg away from DOWN_QUAT: the IK's rotation error is then
+    ill-defined and its solutions erratic.)"""
+    c, s, r = math.cos(yaw / 2), math.sin(yaw / 2), math.sqrt(0.5)
+    # wxyz: (c, 0, 0, s) * (0, r, 0, r) = (-s r, c r, s r, c r)
+    return np.array([c * r, s * r, c * r, -s * r])
+
+
+def _rotation(quat_xyzw: Sequence[float]) -> np.ndarray:
+    sim = _sim()
+    return sim.quat_to_mat(sim.xyzw_to_wxyz(quat_xyzw))
+
+
+def _quat_xyzw(mat: np.ndarray) -> np.ndarray:
+    sim = _sim()
+    return sim.wxyz_to_xyzw(sim.mat_to_quat(mat))
+
+
+@expert("pick_and_lift")
+def pick_and_lift_expert(env, rng):
+    """3 steps, the gripper pointing down with no turn (rotation-invariant): above the red cube,
+    down to its centre + close, up into the target sphere."""
+    p = env.privileged()
+    cube = np.asarray(p["cubes"][0]["pos"], np.float64)
+    yield act(cube + [0, 0, 0.1], gripper_open=OPEN)
+    yield act(cube, gripper_open=CLOSED)
+    yield act(p["target"]["pos"], gripper_open=CLOSED)
+
+
+@expert("pick_up_cup")
+def pick_up_cup_expert(env, rng):
+    """3 steps, a body grasp: above the red cup, fingers around its body at half height + close,
+    lift by 15 cm."""
+    cup = env.privileged()["cups"][0]
+    grasp = np.asarray(cup["pos"], np.float64) + [0, 0, cup["height"] / 2]
+    yield act(grasp + [0, 0, 0.1], gripper_open=OPEN)
+    yield act(grasp, gripper_open=CLOSED)
+    yield act(grasp + [0, 0, 0.15], gripper_open=CLOSED)
+
+
+@expert("slide_block_to_target")
+def slide_block_to_target_expert(env, rng):
+    """3 steps with the closed gripper, its flat finger ends turned to the block face that looks at
+    the target: above a point behind the block (on the line target -> block), down to 2 cm above the
+    table, push along the line until the block's centre is on the target's."""
+    p = env.privileged()
+    block, target = np.asarray(p["block"]["pos"], np.float64), np.asarray(p["target"]["pos"], np.float64)
+    u = (target - block)[:2] / np.linalg.norm((target - block)[:2])
+    face = yaw_of(p["block"]["quat"])  # the block face normal closest to the push direction, mod 90 deg
+    face += math.pi / 2 * round((math.atan2(u[1], u[0]) - face) / (math.pi / 2))
+    q = down_yaw(face)  # the fingers' flat ends (normal: gripper x) flush with that face
+    reach = p["block"]["size"][0] + 0.012  # block half edge + the fingers' half width
+    start = np.array([*(block[:2] - u * (reach + 0.01)), 0.02])  # 1 cm behind: no impact when the push starts
+    end = np.array([*(target[:2] - u * reach), 0.02])
+    yield act(start + [0, 0, 0.06], q, CLOSED)
+    yield act(start, q, CLOSED)
+    yield act(end, q, CLOSED)
+
+
+@expert("put_knife_on_chopping_board")
+def put_knife_on_chopping_board_expert(env, rng):
+    """5 steps: above the handle (turned to the knife), down until the fingertips are 4 mm above the
+    table + close, lift, over the board with the knife turned along the board (the turn of at most
+    90 deg that aligns it), down until the knife is 5 mm above the board + open."""
+    p = env.privileged()
+    knife = p["knife"]
+    handle = np.asarray(knife["handle"], np.float64)
+    q = down_yaw(half_turn(heading(knife["quat"])))
+    yield act(handle + [0, 0, 0.08], q, OPEN)
+    yield act(handle + [0, 0, 0.008], q, CLOSED)
+    yield act(handle + [0, 0, 0.12], q, CLOSED)
+    # Where the held knife must go: its extent centre on the board's centre, along the board.
+    p = env.privileged()
+    knife, board = p["knife"], p["board"]
+    yaw_k, yaw_b = heading(knife["quat"]), heading(board["quat"])
+    yaw = yaw_b + math.pi * round((yaw_k - yaw_b) / math.pi)  # the board axis direction closest to the knife's
+    R_goal = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+    mid = 0.5 * (knife["tip"] + knife["end"]) - knife["pos"]  # origin -> extent centre (world)
+    origin = np.asarray(board["pos"], np.float64) - R_goal @ (_rotation(knife["quat"]).T @ mid)
+    origin[2] = board["pos"][2] + knife["handle_size"][2] + 0.005
+    R_k, R_t = _rotation(knife["quat"]), _rotation(p["tcp_pose"][3:])
+    tcp = origin + R_goal @ (R_k.T @ (p["tcp_pose"][:3] - knife["pos"]))  # keep the grasp: T_goal T_knife^-1 T_tcp
+    q_goal = _quat_xyzw(R_goal @ R_k.T @ R_t)
+    yield act(tcp + [0, 0, 0.1], q_goal, CLOSED)
+    yield act(tcp, q_goal, OPEN)
+
+
+@expert("put_money_in_safe")
+def put_money_in_safe_expert(env, rng):
+    """6 steps, the gripper pointing horizontally: 15 cm above the money's rear end on its stand
+    (open, pointing along the money), down until the fingers hold its last 2.5 cm + close, 4 cm up,
+    21 cm in front of the safe's upper compartment (pointing into the safe), in until the money's
+    rear is 3 cm inside, open (it drops 1 cm onto the shelf)."""
+    p = env.privileged()
+    money, safe = p["money"], p["safe"]
+    yaw = heading(money["quat"])
+    u = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    grasp = np.asarray(money["pos"], np.float64) - u * (money["size"][0] - 0.01)
+    yield act(grasp + [0, 0, 0.15], forward_yaw(yaw), OPEN)
+    yield act(grasp, forward_yaw(yaw), CLOSED)
+    yield act(grasp + [0, 0, 0.04], forward_yaw(yaw), CLOSED)
+    axis = np.asarray(safe["axis"], np.float64)
+    yaw_in = math.atan2(axis[1], axis[0])
+    inside = np.asarray(safe["front"], np.float64) + 0.04 * axis + [0, 0, money["size"][2] + 0.01]
+    yield act(inside - 0.21 * axis, forward_yaw(yaw_in), CLOSED)
+    yield act(inside, forward_yaw(yaw_in), CLOSED)
+    yield act(inside, forward_yaw(yaw_in), OPEN)
+
+
+@expert("take_money_out_safe")
+def take_money_out_safe_expert(env, rng):
+    """4 steps, the gripper pointing horizontally along the money: 15 cm above a point 14 cm in front
+    of its rear end (open; the hand turns horizontal clear of the safe's hood), down there, in until
+    the fingers hold the money's last 2.5 cm + close, back out by 19 cm (and 1 cm up) with it."""
+    money = env.privileged()["money"]
+    yaw = heading(money["quat"])
+    u = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    grasp = np.asarray(money["pos"], np.float64) - u * (money["size"][0] - 0.01)
+    yield act(grasp - 0.14 * u + [0, 0, 0.15], forward_yaw(yaw), OPEN)
+    yield act(grasp - 0.14 * u, forward_yaw(yaw), OPEN)
+    yield act(grasp, forward_yaw(yaw), CLOSED)
+    yield act(grasp - 0.19 * u + [0, 0, 0.01], forward_yaw(yaw), CLOSED)
+
+
+@expert("stack_wine")
+def stack_wine_expert(env, rng):
+    """5 steps: above the bottle's neck, down to the neck + close, up by 10 cm (the bottom clears
+    the rack's walls), over the middle slot, down until the bottle is 5 mm above the slot floor + open."""
+    p = env.privileged()
+    bottle, slot = p["bottle"], np.asarray(p["rack"]["slots"][1], np.float64)
+    neck = np.asarray(bottle["neck"], np.float64)
+    place = slot + [0, 0, neck[2] - bottle["pos"][2] + 0.005]
+    yield act(neck + [0, 0, 0.08], gripper_open=OPEN)
+    yield act(neck, gripper_open=CLOSED)
+    yield act(neck + [0, 0, 0.1], gripper_open=CLOSED)
+    yield act(place + [0, 0, 0.1], gripper_open=CLOSED)
+    yield act(place, gripper_open=OPEN)
+
+
+@expert("take_umbrella_out_of_umbrella_stand")
+def take_umbrella_out_expert(env, rng):
+    """4 steps: above the handle, down until the fingertips are 1.2 cm above the stand's rim +
+    close (on the 4 cm of handle above the rim), straight up by 9 cm, then by 18 cm."""
+    p = env.privileged()
+    grasp = np.asarray(p["umbrella"]["handle"], np.float64)
+    grasp[2] = p["stand"]["rim"] + FINGER_BELOW_TCP + 0.012
+    yield act(grasp + [0, 0, 0.08], gripper_open=OPEN)
+    yield act(grasp, gripper_open=CLOSED)
+    for dz in (0.09, 0.18):
+        yield act(grasp + [0, 0, dz], gripper_open=CLOSED)
+
+
+@expert("open_drawer")
+def open_drawer_expert(env, rng):
+    """4 steps, turned to the cabinet: above the handle, down to the bar + close (the fingers
+    close on its ends), pull along the slide by 8 cm, then by 16 cm."""
+    p = env.privileged()
+    handle, axis = np.asarray(p["handle"]["pos"], np.float64), np.asarray(p["axis"], np.float64)
+    q = down_yaw(half_turn(heading(p["handle"]["quat"])))
+    yield act(handle + [0, 0, 0.08], q, OPEN)
+    yield act(handle, q, CLOSED)
+    yield act(handle + 0.08 * axis, q, CLOSED)
+    yield act(handle + 0.16 * axis, q, CLOSED)
+
+
+@expert("close_drawer")
+def close_drawer_expert(env, rng):
+    """3 steps with the closed gripper, turned to the cabinet: above a point 3 cm in front of the
+    open drawer's face, 7 cm beside the handle, near the top of the face; down there; push along
+    the slide until the fingers are 2 mm past the closed face."""
+    p = env.privileged()
+    axis = np.asarray(p["axis"], np.float64)
+    yaw = heading(p["cabinet"]["quat"])
+    side = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+    face = np.asarray(p["cabinet"]["front"], np.float64) + side * 0.07
+    face[2] = 0.115
+    q = down_yaw(half_turn(yaw))
+    start = face + axis * (p["drawer"]["opening"] + 0.03)
+    yield act(start + [0, 0, 0.08], q, CLOSED)
+    yield act(start, q, CLOSED)
+    yield act(face + axis * 0.01, q, CLOSED)
+
+
+@expert("turn_tap")
+def turn_tap_expert(env, rng):
+    """3 steps: above the knob, down + close on it, screw the gripper by +90 deg about its own axis."""
+    knob = env.privileged()["knob"]
+    pos, yaw = np.asarray(knob["pos"], np.float64), half_turn(heading(knob["quat"]))
+    yield act(pos + [0, 0, 0.08], down_yaw(yaw), OPEN)
+    yield act(pos, down_yaw(yaw), CLOSED)
+    yield act(pos, down_yaw(yaw + math.pi / 2), CLOSED)
+
+
 # ----------------------------------------------------------------------------------------------
 # Running an expert: one episode
 # ----------------------------------------------------------------------------------------------

@@ -40,9 +40,11 @@ Additions to the contract (documented here)
     * sim.PALETTE, sim.SYNONYMS, sim.CATEGORIES, sim.HOME_TCP, env.task_state (per-episode task state).
     * Failures: "invalid_action", "unreachable", "ik_failed", "wrong_button", "wrong_order",
       "object_off_table". Failures end the episode (terminated=True, reward 0).
-    * TASK_SETS holds only sets whose tasks all exist ("multivariation", "all"; "10tasks" once its
-      ten tasks are in TASKS); TASK_SETS["10tasks"] before that raises a KeyError naming the missing
-      tasks. TASK_SET_DEFINITIONS lists every set's names.
+    * TASK_SETS holds only sets whose tasks all exist ("10tasks", "multivariation", "all"); a set
+      with a task missing from TASKS raises a KeyError naming it. TASK_SET_DEFINITIONS lists every
+      set's names. Every one of the nine categories has at least one task.
+    * Task.graspables may name articulated bodies (the drawer, the tap knob): the grasp rule welds
+      them to the hand like free objects, and their joints keep them on their slide / hinge.
     * env.solve_ik / env.path_clear / env.held / env.tcp_pose() for experts and robot.py.
 
 Deviations from the paper
@@ -58,6 +60,16 @@ Deviations from the paper
       has closed is welded to the hand (an equality constraint) until the gripper opens.
     * Success is checked at the end of each macro-step on the physics state (RLBench checks every
       simulation step); button presses are detected on every physics tick.
+    * The paper's ten tasks and open_drawer / close_drawer / turn_tap are single-variation tabletop
+      analogues (the paper's multi-task setting uses one variation per task): no RLBench colour,
+      shelf, drawer or left/right-tap variations. Where the UR5-like gripper or our IK needed it
+      they differ in layout, not in the challenge: the money goes into the safe with the gripper
+      pointing horizontally (a down-pointing hand cannot get under the roof) and starts on a stand
+      level with the shelf; the safe stands turned so that it hides its inside from the right
+      shoulder camera; the knife lies flat on the table; the wine bottle goes upright into a slot.
+    * turn_tap is in the "screw" category here (a round knob grasped and screwed by turning the
+      gripper about its own axis); the paper lists turn tap under "multimodal", and its screw tasks
+      (turn oven on, change clock, open window, open wine bottle) are not modelled.
 """
 from __future__ import annotations
 
@@ -994,10 +1006,640 @@ class Tower(ColourSequenceTask):
                 + "".join(", then put the %s cube on top of it" % c for c in colours[1:])]
 
 
+# --- helpers for the single-variation tabletop tasks below ----------------------------------
+def _g(kind: str, size, pos=(0, 0, 0), name: str = "", bits: str = OBJ_BITS, rgba=None, yaw: float | None = None,
+       friction: float | None = None, extra: str = "") -> str:
+    """One MJCF geom: kind box/cylinder/sphere, size and pos in the body frame, optional rgba, yaw,
+    sliding friction and extra attributes."""
+    attrs = f'name="{name}" ' if name else ""
+    attrs += f'type="{kind}" size="{_fmt(size)}" pos="{_fmt(pos)}"'
+    attrs += f' euler="0 0 {yaw:.6f}"' if yaw is not None else ""
+    attrs += f' rgba="{_fmt(rgba)}"' if rgba is not None else ""
+    attrs += f' friction="{friction} 0.01 0.001"' if friction is not None else ""
+    return f"<geom {attrs} {bits} {extra}/>"
+
+
+def _tube(prefix: str, r_in: float, wall: float, z0: float, z1: float, n: int = 12, rgba=None) -> str:
+    """An open tube (cup wall, umbrella stand) from n boxes: inner radius r_in, from z0 to z1."""
+    r, half_len = r_in + wall / 2, (r_in + wall) * math.tan(math.pi / n)
+    return "".join(_g("box", (wall / 2, half_len, (z1 - z0) / 2), (r * math.cos(a), r * math.sin(a), (z0 + z1) / 2),
+                      f"{prefix}{i}", rgba=rgba, yaw=a) for i, a in enumerate(2 * math.pi * np.arange(n) / n))
+
+
+def _colour_body(env: Env, body: str, colour: str) -> None:
+    """Colour every geom of a body."""
+    env.model.geom_rgba[env.model.geom_bodyid == env.model.body(body).id] = _rgba(colour)
+
+
+def _local_xy(env: Env, point: np.ndarray, body: str) -> np.ndarray:
+    """xy of a world point in the frame of a (static, upright) body."""
+    b = env.data.body(body)
+    return (b.xmat.reshape(3, 3).T @ (np.asarray(point) - b.xpos))[:2]
+
+
+def _free(env: Env, body: str) -> dict:
+    p, q = env.body_pose(body)
+    return {"pos": p, "quat": wxyz_to_xyzw(q)}
+
+
+def _place_static(env: Env, body: str, xy, yaw: float = 0.0) -> None:
+    env.model.body(body).pos[:2] = xy
+    env.model.body(body).quat[:] = yaw_quat(yaw)
+
+
+# --- pick_and_lift --------------------------------------------------------------------------
+class PickAndLift(Task):
+    """pick_and_lift (rotation_invariant): a red cube and two distractor cubes of other random
+    colours (5 cm, random yaw) and a small translucent green target sphere (visual only) 15-30 cm
+    above the object area. Success when the red cube is held with its centre within 4 cm of the
+    target centre. A down-pointing gripper never needs to turn: the 11 cm opening spans the cube's
+    7 cm diagonal and the grasp rule welds whatever touches both fingers.
+    privileged(): cubes [{colour, pos, quat (xyzw), size (edge)}] (cubes[0] is the red one),
+    target {pos, radius}."""
+    name, category, max_steps = "pick_and_lift", "rotation_invariant", 8
+    graspables = ("cube0", "cube1", "cube2")
+    target_radius, success_dist = 0.02, 0.04
+
+    def xml(self):
+        h = CUBE_SIZE / 2
+        cubes = "".join(f'<body name="cube{i}" pos="0.5 {0.1 * i} {h}"><joint name="cube{i}" type="free"/>'
+                        f'{_g("box", (h, h, h), name=f"cube{i}")}</body>'
+                        for i in range(3))
+        return cubes + (f'<body name="lift_target" pos="0.5 0 0.2">'
+                        f'{_g("sphere", (self.target_radius,), bits=VISUAL, rgba=(0, 1, 0, 0.5))}</body>')
+
+    def reset(self, env, rng, spec):
+        colours = ["red"] + _other_colours(rng, ["red"], 2)
+        xy = _sample_xy(rng, 3, min_dist=0.12)
+        for i, c in enumerate(colours):
+            env.set_free_pose(f"cube{i}", [*xy[i], CUBE_SIZE / 2], yaw_quat(rng.uniform(-math.pi / 4, math.pi / 4)))
+            env.set_colour([f"cube{i}"], c)
+        env.model.body("lift_target").pos[:] = [*rng.uniform(*OBJECT_REGION), rng.uniform(0.15, 0.3)]
+        env.task_state["colours"] = colours
+
+    def success(self, env):
+        d = np.linalg.norm(env.data.body("cube0").xpos - env.model.body("lift_target").pos)
+        return env.held == "cube0" and bool(d < self.success_dist)
+
+    def privileged(self, env):
+        cubes = [{"colour": c, **_free(env, f"cube{i}"), "size": CUBE_SIZE}
+                 for i, c in enumerate(env.task_state["colours"])]
+        target = {"pos": env.model.body("lift_target").pos.copy(), "radius": self.target_radius}
+        return {"cubes": cubes, "target": target}
+
+    def templates(self, colours):
+        return ["pick up the red block and lift it up to the target", "grasp the red block to the target",
+                "lift the red block up to the target"]
+
+
+# --- pick_up_cup ----------------------------------------------------------------------------
+CUP_RADIUS, CUP_HEIGHT, CUP_WALL = 0.04, 0.09, 0.006  # outer radius, height, wall thickness (m)
+
+
+class PickUpCup(Task):
+    """pick_up_cup (multimodal): a red cup and a cup of another random colour (8 cm wide, 9 cm tall:
+    a tube of 12 wall boxes on a thin bottom disc). Success when the red cup is held with its bottom
+    more than 10 cm above the table. It can be grasped around its body (the cup fits the 11 cm
+    opening) or by its rim (one finger inside, one outside): several ways to solve it.
+    privileged(): cups [{colour, pos (bottom centre), quat (xyzw), radius (outer), height, wall}]
+    (cups[0] is the red one)."""
+    name, category, max_steps = "pick_up_cup", "multimodal", 8
+    graspables = ("cup0", "cup1")
+    lift = 0.1
+
+    def xml(self):
+        return "".join(f'<body name="cup{i}" pos="0.5 {0.2 * i} 0"><joint name="cup{i}" type="free"/>'
+                       + _tube(f"cup{i}_wall", CUP_RADIUS - CUP_WALL, CUP_WALL, 0, CUP_HEIGHT)
+                       + _g("cylinder", (CUP_RADIUS - CUP_WALL, 0.003), (0, 0, 0.004), f"cup{i}_bottom") + "</body>"
+                       for i in range(2))
+
+    def reset(self, env, rng, spec):
+        colours = ["red"] + _other_colours(rng, ["red"], 1)
+        xy = _sample_xy(rng, 2, min_dist=0.16)
+        for i, c in enumerate(colours):
+            env.set_free_pose(f"cup{i}", [*xy[i], 0.0], yaw_quat(rng.uniform(-math.pi, math.pi)))
+            _colour_body(env, f"cup{i}", c)
+        env.task_state["colours"] = colours
+
+    def success(self, env):
+        return env.held == "cup0" and bool(env.data.body("cup0").xpos[2] > self.lift)
+
+    def privileged(self, env):
+        return {"cups": [{"colour": c, **_free(env, f"cup{i}"), "radius": CUP_RADIUS, "height": CUP_HEIGHT,
+                          "wall": CUP_WALL} for i, c in enumerate(env.task_state["colours"])]}
+
+    def templates(self, colours):
+        return ["pick up the red cup", "grasp the red cup and lift it", "lift the red cup"]
+
+
+# --- slide_block_to_target -----------------------------------------------------------------
+class SlideBlockToTarget(Task):
+    """slide_block_to_target (tools): a flat 7x7x4 cm block and a 10 cm green target square on the
+    table, 15-22 cm apart, a face of the block turned towards the target within +-15 deg. The block
+    is not graspable (the grasp rule never welds it): it can only be pushed, the closed gripper
+    being the tool. Success when the block's centre lies inside the target square and the block
+    rests on the table.
+    privileged(): block {pos, quat (xyzw), size (half sizes)}, target {pos, size (side)}."""
+    name, category, max_steps = "slide_block_to_target", "tools", 8
+    half, target_size = (0.035, 0.035, 0.02), 0.10  # block half sizes (flat: pushed, it slides, never tips)
+
+    def xml(self):
+        (hx, hy, hz), t = self.half, self.target_size / 2
+        block = _g("box", (hx, hy, hz), name="block", rgba=(0.85, 0.1, 0.1, 1))
+        target = _g("box", (t, t, 0.0005), (0, 0, 0.0005), bits=VISUAL, rgba=(0, 0.6, 0, 1))
+        return (f'<body name="block" pos="0.5 0 {hz}"><joint name="block" type="free"/>{block}</body>'
+                f'<body name="slide_target" pos="0.5 0.2 0">{target}</body>')
+
+    def reset(self, env, rng, spec):
+        for _ in range(1000):
+            block, target = rng.uniform(*OBJECT_REGION, size=(2, 2))
+            if 0.15 <= np.linalg.norm(target - block) <= 0.22:
+                break
+        yaw = math.atan2(*(target - block)[::-1]) + rng.uniform(-math.pi / 12, math.pi / 12)  # a face to the target
+        env.set_free_pose("block", [*block, self.half[2]], yaw_quat(yaw))
+        env.model.body("slide_target").pos[:2] = target
+
+    def success(self, env):
+        p, t = env.data.body("block").xpos, env.model.body("slide_target").pos
+        return bool(np.all(np.abs(p[:2] - t[:2]) < self.target_size / 2) and p[2] < 2 * self.half[2])
+
+    def privileged(self, env):
+        return {"block": {**_free(env, "block"), "size": np.array(self.half)},
+                "target": {"pos": env.model.body("slide_target").pos.copy(), "size": self.target_size}}
+
+    def templates(self, colours):
+        return ["slide the block to target", "slide the block onto the target",
+                "push the block until it is sitting on top of the target",
+                "cover the target with the block by pushing the block in its direction"]
+
+
+# --- put_knife_on_chopping_board --------------------------------------------------------------
+KNIFE_HANDLE = (0.05, 0.011, 0.011)  # handle half sizes: 10 cm long, 2.2 cm square section
+KNIFE_BLADE = (0.065, 0.016, 0.002)  # blade half sizes: 13 cm long, 3.2 cm wide, 4 mm thick
+BOARD = (0.15, 0.09, 0.01)  # chopping board half sizes
+
+
+class PutKnifeOnChoppingBoard(Task):
+    """put_knife_on_chopping_board (precision): a knife (a 2.2 cm high handle box and a 4 mm thin
+    blade, 23 cm long, random yaw) lying flat on the table and a 30x18 cm chopping board (random
+    yaw within +-30 deg) on the other side. The handle is low: the fingertips must end up between the
+    table and the 2.2 cm handle top, turned to the knife's yaw (a precise grasp). Success when the
+    knife lies on the board (handle end and blade tip inside the board, at the board's height) and
+    is not held. The knife frame: origin at the handle/blade joint, handle centre at (-0.05, 0, 0),
+    blade along +x; its origin is 1.1 cm above what it lies on.
+    privileged(): knife {pos (origin), quat (xyzw), handle (centre, world), tip, end (world),
+    handle_size, blade_size (half sizes)}, board {pos (top centre), quat (xyzw), size (half sizes)}."""
+    name, category, max_steps = "put_knife_on_chopping_board", "precision", 10
+    graspables = ("knife",)
+    tip, end = KNIFE_BLADE[0] * 2, -KNIFE_HANDLE[0] * 2  # blade tip / handle end along the knife x
+
+    def xml(self):
+        hx, bx = KNIFE_HANDLE[0], KNIFE_BLADE[0]
+        knife = (f'<body name="knife" pos="0.5 0 {KNIFE_HANDLE[2]}"><joint name="knife" type="free"/>'
+                 + _g("box", KNIFE_HANDLE, (-hx, 0, 0), "knife_handle", rgba=(0.2, 0.12, 0.08, 1), friction=1.2)
+                 + _g("box", KNIFE_BLADE, (bx, 0, KNIFE_BLADE[2] - KNIFE_HANDLE[2]), "knife_blade",
+                      rgba=(0.8, 0.8, 0.85, 1))
+                 + "</body>")
+        board = _g("box", BOARD, (0, 0, BOARD[2]), "board", rgba=(0.85, 0.7, 0.45, 1))
+        return knife + f'<body name="board" pos="0.5 0.2 0">{board}</body>'
+
+    def reset(self, env, rng, spec):
+        side = rng.choice([-1.0, 1.0])
+        board_xy = [rng.uniform(0.47, 0.58), side * rng.uniform(0.14, 0.2)]
+        _place_static(env, "board", board_xy, rng.uniform(-math.pi / 6, math.pi / 6))
+        yaw = rng.uniform(-math.pi, math.pi)
+        centre = np.array([rng.uniform(0.44, 0.6), -side * rng.uniform(0.1, 0.18)])
+        origin = centre - 0.015 * np.array([math.cos(yaw), math.sin(yaw)])  # extent centre is 1.5 cm along +x
+        env.set_free_pose("knife", [*origin, KNIFE_HANDLE[2]], yaw_quat(yaw))
+
+    def _points(self, env):
+        b = env.data.body("knife")
+        R = b.xmat.reshape(3, 3)
+        return b.xpos + R @ [-KNIFE_HANDLE[0], 0, 0], b.xpos + R @ [self.tip, 0, 0], b.xpos + R @ [self.end, 0, 0]
+
+    def success(self, env):
+        if env.held is not None:
+            return False
+        top = 2 * BOARD[2]
+        ok = [np.all(np.abs(_local_xy(env, p, "board")) < BOARD[:2]) and abs(p[2] - top - KNIFE_HANDLE[2]) < 0.012
+              for p in self._points(env)[1:]]
+        return bool(all(ok))
+
+    def privileged(self, env):
+        handle, tip, end = self._points(env)
+        board = {"pos": env.data.body("board").xpos + [0, 0, 2 * BOARD[2]],
+                 "quat": wxyz_to_xyzw(env.data.body("board").xquat), "size": np.array(BOARD)}
+        return {"knife": {**_free(env, "knife"), "handle": handle, "tip": tip, "end": end,
+                          "handle_size": np.array(KNIFE_HANDLE), "blade_size": np.array(KNIFE_BLADE)}, "board": board}
+
+    def templates(self, colours):
+        return ["put the knife on the chopping board", "place the knife on the chopping board",
+                "pick up the knife and leave it on the chopping board",
+                "move the knife from the table to the chopping board"]
+
+
+# --- put_money_in_safe / take_money_out_safe ---------------------------------------------------
+SAFE = (0.10, 0.13, 0.24)  # half depth (x), half width (y), height (m) in the safe frame; open towards -x
+SAFE_WALL, SAFE_SHELF = 0.012, 0.15  # wall thickness; shelf top height
+SAFE_YAW = (math.radians(-35), math.radians(-20))  # the opening turns away from the right shoulder camera
+MONEY = (0.07, 0.035, 0.02)  # half sizes of the stack of bank notes
+
+
+class _SafeBase(Task):
+    """A safe: a box (20 cm deep, 26 cm wide, 25 cm tall) open at its front, with a shelf (top at
+    15 cm) between two compartments; roof and side walls reach 5 cm past the opening (a hood). It
+    stands turned by 20-35 deg so that its opening faces away from the right shoulder camera: roof
+    and walls hide the inside from that view (tests check that no pixel of the money on
+    the shelf reaches it). Money: a 14x7x4 cm stack of bank notes, grasped across its width with the
+    gripper pointing horizontally into the safe (a down-pointing gripper cannot reach under the
+    roof). Safe frame: origin at the centre of its footprint on the table, x from the opening
+    to the back.
+    privileged(): money {pos (centre), quat (xyzw), size (half sizes)}; safe {pos, quat (xyzw),
+    size (half depth, half width, height), shelf_z (shelf top), front (world centre of the opening
+    at shelf height), axis (world unit vector pointing into the safe)}; put_money_in_safe adds
+    stand {pos (top centre), quat, size (half sizes)}."""
+    graspables = ("money",)
+
+    def xml(self):
+        d, w, h = SAFE
+        t = SAFE_WALL
+        walls = [((d, w, t / 2), (0, 0, t / 2)), ((d + 0.025, w, t / 2), (-0.025, 0, h - t / 2)),  # floor, roof + visor
+                 ((t / 2, w, h / 2), (d - t / 2, 0, h / 2)),  # back
+                 ((d + 0.025, t / 2, h / 2), (-0.025, w - t / 2, h / 2)),  # sides, with the hood
+                 ((d + 0.025, t / 2, h / 2), (-0.025, t / 2 - w, h / 2)),
+                 ((d - t / 2, w - t, t / 2), (-t / 2, 0, SAFE_SHELF - t / 2))]  # shelf
+        safe = "".join(_g("box", s, p, f"safe{i}", rgba=(0.3, 0.32, 0.35, 1)) for i, (s, p) in enumerate(walls))
+        money = (f'<body name="money" pos="0.5 0 0.2"><joint name="money" type="free"/>'
+                 f'{_g("box", MONEY, name="money", rgba=(0.35, 0.6, 0.35, 1), friction=1.2)}</body>')
+        return f'<body name="safe" pos="0.6 0 0">{safe}</body>' + money + self.extra_bodies()
+
+    def extra_bodies(self) -> str:
+        return ""
+
+    def place_safe(self, env, rng, y_range: tuple[float, float]) -> tuple[np.ndarray, float]:
+        xy, yaw = np.array([rng.uniform(0.64, 0.7), rng.uniform(*y_range)]), rng.uniform(*SAFE_YAW)
+        _place_static(env, "safe", xy, yaw)
+        return xy, yaw
+
+    def to_world(self, env, local) -> np.ndarray:
+        b = env.model.body("safe")
+        return b.pos + quat_to_mat(b.quat) @ np.asarray(local, np.float64)
+
+    def inside(self, env, point) -> bool:
+        """A world point lies within the safe's outer box."""
+        b = env.model.body("safe")
+        local = quat_to_mat(b.quat).T @ (np.asarray(point) - b.pos)
+        return bool(abs(local[0]) < SAFE[0] and abs(local[1]) < SAFE[1] and -0.01 < local[2] < SAFE[2])
+
+    def money_corners(self, env) -> np.ndarray:
+        b = env.data.body("money")
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])  # (8,3)
+        return b.xpos + (signs * MONEY) @ b.xmat.reshape(3, 3).T  # (8,3) world
+
+    def privileged(self, env):
+        b = env.model.body("safe")
+        safe = {"pos": b.pos.copy(), "quat": wxyz_to_xyzw(b.quat), "size": np.array(SAFE), "shelf_z": SAFE_SHELF,
+                "front": self.to_world(env, [-SAFE[0], 0, SAFE_SHELF]), "axis": quat_to_mat(b.quat)[:, 0].copy()}
+        return {"money": {**_free(env, "money"), "size": np.array(MONEY)}, "safe": safe}
+
+
+class PutMoneyInSafe(_SafeBase):
+    """put_money_in_safe (visual_occlusion): the money starts on a small stand (its top level with
+    the safe's shelf, smaller than the money so that the fingers pass) 8-14 cm in front of the
+    safe and 24-30 cm to its left, turned like the safe within +-10 deg. Success when the money lies
+    on the shelf entirely inside the safe and is not held. See _SafeBase for the safe and
+    privileged()."""
+    name, category, max_steps = "put_money_in_safe", "visual_occlusion", 12
+    stand = (0.05, 0.025, SAFE_SHELF / 2)  # half sizes
+
+    def extra_bodies(self):
+        return (f'<body name="money_stand" pos="0.45 -0.2 0">'
+                f'{_g("box", self.stand, (0, 0, SAFE_SHELF / 2), "money_stand", rgba=(0.45, 0.45, 0.5, 1))}</body>')
+
+    def reset(self, env, rng, spec):
+        _, yaw = self.place_safe(env, rng, (-0.2, -0.05))
+        xy = self.to_world(env, [-SAFE[0] - rng.uniform(0.08, 0.14), rng.uniform(0.24, 0.3), 0])[:2]
+        yaw += rng.uniform(-math.pi / 18, math.pi / 18)
+        _place_static(env, "money_stand", xy, yaw)
+        env.set_free_pose("money", [*xy, SAFE_SHELF + MONEY[2]], yaw_quat(yaw))
+
+    def success(self, env):
+        z = env.data.body("money").xpos[2]
+        return (env.held is None and all(self.inside(env, p) for p in self.money_corners(env))
+                and abs(z - SAFE_SHELF - MONEY[2]) < 0.01)
+
+    def privileged(self, env):
+        b = env.model.body("money_stand")
+        return {**super().privileged(env), "stand": {"pos": b.pos + [0, 0, SAFE_SHELF], "quat": wxyz_to_xyzw(b.quat),
+                                                      "size": np.array(self.stand)}}
+
+    def templates(self, colours):
+        return ["put the money away in the safe", "leave the money on the shelf of the safe",
+                "place the stack of bank notes on the shelf of the safe"]
+
+
+class TakeMoneyOutSafe(_SafeBase):
+    """take_money_out_safe (visual_occlusion): the money starts on the safe's shelf, 1.5-3 cm behind
+    the opening, turned within +-5 deg of the safe. Success when no corner of the money is inside
+    the safe's outer box (held, or put anywhere else). See _SafeBase for the safe and privileged()."""
+    name, category, max_steps = "take_money_out_safe", "visual_occlusion", 8
+
+    def reset(self, env, rng, spec):
+        _, yaw = self.place_safe(env, rng, (-0.1, 0.1))
+        local = [-SAFE[0] + MONEY[0] + rng.uniform(0.015, 0.03), rng.uniform(-0.03, 0.03), SAFE_SHELF + MONEY[2]]
+        env.set_free_pose("money", self.to_world(env, local), yaw_quat(yaw + rng.uniform(-math.pi / 36, math.pi / 36)))
+
+    def success(self, env):
+        return not any(self.inside(env, p) for p in self.money_corners(env))
+
+    def templates(self, colours):
+        return ["take the money out of the safe", "take the stack of bank notes out of the safe",
+                "remove the money from the safe"]
+
+
+# --- stack_wine -------------------------------------------------------------------------------
+BOTTLE_R, BOTTLE_BODY_H, NECK_R, NECK_Z = 0.03, 0.15, 0.012, (0.17, 0.24)  # bottle radii and heights
+RACK_SLOT, RACK_WALL, RACK_H, RACK_BASE = (0.04, 0.045), 0.01, 0.07, 0.01  # slot inner half sizes, walls, base
+
+
+class StackWine(Task):
+    """stack_wine (planning): a wine bottle (6 cm body, 15 cm tall, a narrow neck up to 24 cm) stands
+    on the table; a rack with three slots (8x9 cm inner, 7 cm high walls; random yaw within
+    +-20 deg) stands elsewhere. Sub-goals: grasp the bottle by the neck (the palm would hit the neck
+    when grasping the body), lift it over the 7 cm walls, line it up with a slot (1-1.5 cm
+    clearance), lower it in, let go. Success when the bottle stands upright (within 15 deg) on the
+    rack's base inside a slot and is not held. Bottle frame: origin at the bottom centre.
+    privileged(): bottle {pos (bottom centre), quat (xyzw), radius, neck (centre of the neck, world),
+    neck_radius, height}; rack {pos, quat (xyzw), slots [(3,) slot floor centres, world],
+    slot_size (inner half sizes), wall_height, base_height}."""
+    name, category, max_steps = "stack_wine", "planning", 10
+    graspables = ("bottle",)
+    slots_y = (-0.1, 0.0, 0.1)  # slot centres along the rack's y
+
+    def xml(self):
+        glass = (0.1, 0.35, 0.15, 1)
+        bottle = (f'<body name="bottle" pos="0.5 0 0"><joint name="bottle" type="free"/>'
+                  + _g("cylinder", (BOTTLE_R, BOTTLE_BODY_H / 2), (0, 0, BOTTLE_BODY_H / 2), "bottle_body", rgba=glass)
+                  + _g("cylinder", (0.02, 0.01), (0, 0, BOTTLE_BODY_H + 0.01), "bottle_shoulder", rgba=glass)
+                  + _g("cylinder", (NECK_R, (NECK_Z[1] - NECK_Z[0]) / 2), (0, 0, sum(NECK_Z) / 2), "bottle_neck",
+                       rgba=glass)
+                  + "</body>")
+        sx, sy = RACK_SLOT
+        t, wood = RACK_WALL, (0.55, 0.35, 0.2, 1)
+        half_y = 0.15
+        geoms = [_g("box", (sx + t, half_y, RACK_BASE / 2), (0, 0, RACK_BASE / 2), "rack_base", rgba=wood)]
+        for i, y in enumerate((-half_y + t / 2, -0.05, 0.05, half_y - t / 2)):  # walls between the slots
+            geoms.append(_g("box", (sx + t, t / 2, RACK_H / 2), (0, y, RACK_H / 2), f"rack_wall_y{i}", rgba=wood))
+        for i, x in enumerate((-sx - t / 2, sx + t / 2)):  # front and back walls
+            geoms.append(_g("box", (t / 2, half_y, RACK_H / 2), (x, 0, RACK_H / 2), f"rack_wall_x{i}", rgba=wood))
+        return bottle + f'<body name="rack" pos="0.5 0.2 0">{"".join(geoms)}</body>'
+
+    def reset(self, env, rng, spec):
+        for _ in range(1000):
+            bottle = rng.uniform(*OBJECT_REGION)
+            rack = rng.uniform([0.5, -0.2], [0.6, 0.2])
+            if abs(bottle[1] - rack[1]) > 0.24:
+                break
+        _place_static(env, "rack", rack, rng.uniform(-math.pi / 9, math.pi / 9))
+        env.set_free_pose("bottle", [*bottle, 0.0])
+
+    def slots(self, env) -> list[np.ndarray]:
+        b = env.data.body("rack")
+        return [b.xpos + b.xmat.reshape(3, 3) @ [0, y, RACK_BASE] for y in self.slots_y]
+
+    def success(self, env):
+        b = env.data.body("bottle")
+        upright = b.xmat.reshape(3, 3)[2, 2] > math.cos(math.radians(15))
+        local = _local_xy(env, b.xpos, "rack")
+        in_slot = any(abs(local[0]) < RACK_SLOT[0] and abs(local[1] - y) < RACK_SLOT[1] for y in self.slots_y)
+        return env.held is None and bool(upright and in_slot and b.xpos[2] < RACK_BASE + 0.01)
+
+    def privileged(self, env):
+        b = env.data.body("bottle")
+        neck = b.xpos + b.xmat.reshape(3, 3) @ [0, 0, sum(NECK_Z) / 2]
+        return {"bottle": {**_free(env, "bottle"), "radius": BOTTLE_R, "neck": neck, "neck_radius": NECK_R,
+                           "height": NECK_Z[1]},
+                "rack": {**_free(env, "rack"), "slots": self.slots(env), "slot_size": np.array(RACK_SLOT),
+                         "wall_height": RACK_H, "base_height": RACK_BASE}}
+
+    def templates(self, colours):
+        return ["stack the wine bottle", "put the wine bottle in the wine rack", "place the wine bottle in the rack",
+                "grasp the bottle and put it away in the rack"]
+
+
+# --- take_umbrella_out_of_umbrella_stand --------------------------------------------------------
+STAND_R_IN, STAND_WALL, STAND_H, STAND_FLOOR = 0.019, 0.008, 0.16, 0.01  # umbrella stand (m)
+UMBRELLA = {"shaft_r": 0.006, "canopy_r": 0.016, "canopy_z": (0.03, 0.14), "handle_r": 0.012,
+            "handle_z": (0.14, 0.19)}  # radii and heights above the umbrella's tip (its frame origin)
+
+
+class TakeUmbrellaOutOfUmbrellaStand(Task):
+    """take_umbrella_out_of_umbrella_stand (precision): a folded umbrella (a 12 mm shaft, a 3.2 cm
+    folded canopy, a 2.4 cm handle; 19 cm in all) stands in a tube stand (3.8 cm inner diameter,
+    16 cm tall, 5.4 cm outside). Only the top 4 cm of the handle stick out of the stand: closing
+    lower, the fingers stop on the tube and never touch the umbrella, so the grasp height has a
+    4 cm window. Success when the umbrella's tip is above the stand's rim (lifted straight out).
+    privileged(): umbrella {pos (tip), quat (xyzw), handle (centre of the part above the rim,
+    world), handle_radius, top (world z of the handle top), length}; stand {pos (floor centre),
+    radius (inner), outer_radius, rim (world z)}."""
+    name, category, max_steps = "take_umbrella_out_of_umbrella_stand", "precision", 10
+    graspables = ("umbrella",)
+
+    def xml(self):
+        u, (h0, h1), (c0, c1) = UMBRELLA, UMBRELLA["handle_z"], UMBRELLA["canopy_z"]
+        umbrella = (f'<body name="umbrella" pos="0.5 0 {STAND_FLOOR}"><joint name="umbrella" type="free"/>'
+                    + _g("cylinder", (u["shaft_r"], h0 / 2), (0, 0, h0 / 2), "umbrella_shaft", rgba=(0.2, 0.2, 0.2, 1))
+                    + _g("cylinder", (u["canopy_r"], (c1 - c0) / 2), (0, 0, (c0 + c1) / 2), "umbrella_canopy",
+                         rgba=(0.1, 0.2, 0.6, 1))
+                    + _g("cylinder", (u["handle_r"], (h1 - h0) / 2), (0, 0, (h0 + h1) / 2), "umbrella_handle",
+                         rgba=(0.45, 0.25, 0.1, 1), friction=1.5) + "</body>")
+        grey = (0.6, 0.6, 0.62, 1)
+        stand = (_tube("stand_wall", STAND_R_IN, STAND_WALL, 0, STAND_H, n=10, rgba=grey)
+                 + _g("cylinder", (STAND_R_IN + STAND_WALL, STAND_FLOOR / 2), (0, 0, STAND_FLOOR / 2), "stand_floor",
+                      rgba=grey))
+        return umbrella + f'<body name="umbrella_stand" pos="0.5 0 0">{stand}</body>'
+
+    def reset(self, env, rng, spec):
+        xy = rng.uniform(OBJECT_REGION[0] + 0.04, OBJECT_REGION[1] - 0.04)
+        _place_static(env, "umbrella_stand", xy)
+        env.set_free_pose("umbrella", [*xy, STAND_FLOOR], yaw_quat(rng.uniform(-math.pi, math.pi)))
+
+    def success(self, env):
+        return bool(env.data.body("umbrella").xpos[2] > STAND_H + 0.01)
+
+    def privileged(self, env):
+        b, (h0, h1) = env.data.body("umbrella"), UMBRELLA["handle_z"]
+        R = b.xmat.reshape(3, 3)
+        top = b.xpos + R @ [0, 0, h1]
+        above = b.xpos + R @ [0, 0, (max(h0, STAND_H - STAND_FLOOR) + h1) / 2]
+        return {"umbrella": {**_free(env, "umbrella"), "handle": above, "handle_radius": UMBRELLA["handle_r"],
+                             "top": float(top[2]), "length": h1},
+                "stand": {"pos": env.model.body("umbrella_stand").pos + [0, 0, STAND_FLOOR], "radius": STAND_R_IN,
+                          "outer_radius": STAND_R_IN + STAND_WALL, "rim": STAND_H}}
+
+    def templates(self, colours):
+        return ["take umbrella out of umbrella stand", "remove the umbrella from the stand",
+                "lift the umbrella out of the stand", "grasp the umbrella by its handle and lift it out of the stand"]
+
+
+# --- open_drawer / close_drawer -----------------------------------------------------------------
+CABINET = (0.11, 0.10, 0.14)  # half depth (x), half width (y), height; front towards -x
+DRAWER_TRAVEL = 0.18
+HANDLE = {"z": 0.10, "stand_off": 0.038, "half_length": 0.045, "half_section": 0.008}  # T-handle on the front
+
+
+class _DrawerBase(Task):
+    """A cabinet (box, front towards the robot) with one drawer on a slide joint (0 = closed, up to
+    16 cm out, damped, with friction) and a T-shaped handle: a 9 cm bar across (y) the front, 3.8 cm
+    in front of it, at 10 cm height, grasped at its two ends with the gripper pointing down (yaw 0).
+    The grasp rule welds the drawer to the hand like any graspable. Cabinet frame: origin at the
+    footprint centre, yaw within +-15 deg.
+    privileged(): drawer {opening (joint position, m), travel}; handle {pos (bar centre, world),
+    quat (xyzw), half_length (along the bar), half_section}; cabinet {pos, quat (xyzw), size,
+    front (centre of the closed drawer's front face, world)}; axis (world unit vector along which
+    the drawer opens)."""
+    graspables = ("drawer",)
+
+    def xml(self):
+        d, w, h = CABINET
+        t, wood, front = 0.01, (0.5, 0.4, 0.3, 1), (0.65, 0.55, 0.42, 1)
+        shell = [((d, w, t / 2), (0, 0, t / 2)), ((d, w, t / 2), (0, 0, h - t / 2)),  # bottom, top
+                 ((t / 2, w, h / 2), (d - t / 2, 0, h / 2)),  # back
+                 ((d, t / 2, h / 2), (0, w - t / 2, h / 2)), ((d, t / 2, h / 2), (0, t / 2 - w, h / 2))]  # sides
+        cabinet = "".join(_g("box", s, p, f"cabinet{i}", rgba=wood) for i, (s, p) in enumerate(shell))
+        dd, dw = d - 0.01, w - t - 0.003  # drawer half depth / half width
+        hs, so = HANDLE["half_section"], HANDLE["stand_off"]
+        parts = [((0.006, w - 0.003, 0.055), (0.006, 0, 0.07)),  # front panel (its outer face at the drawer origin)
+                 ((dd, dw, 0.004), (dd, 0, 0.016)), ((dd, 0.004, 0.03), (dd, dw - 0.004, 0.04)),  # bottom, side
+                 ((dd, 0.004, 0.03), (dd, 0.004 - dw, 0.04)),  # side
+                 ((0.004, dw, 0.03), (2 * dd - 0.004, 0, 0.04)),  # back
+                 ((so / 2, hs, hs), (-so / 2 + 0.001, 0, HANDLE["z"])),  # handle post
+                 ((hs, HANDLE["half_length"], hs), (-so, 0, HANDLE["z"]))]  # handle bar
+        drawer = "".join(_g("box", s, p, f"drawer{i}", rgba=front, friction=1.5)
+                         for i, (s, p) in enumerate(parts))
+        return (f'<body name="cabinet" pos="0.65 0 0">{cabinet}<body name="drawer" pos="{-d} 0 0">'
+                f'<joint name="drawer" type="slide" axis="-1 0 0" range="0 {DRAWER_TRAVEL}" damping="20" '
+                f'frictionloss="5" armature="0.5"/>'
+                f'{drawer}</body></body>')
+
+    def extra_xml(self):  # the drawer slides inside its (static) cabinet
+        return '<contact><exclude body1="cabinet" body2="drawer"/></contact>'
+
+    def place(self, env, rng, opening: float) -> None:
+        _place_static(env, "cabinet", [rng.uniform(0.58, 0.62), rng.uniform(-0.15, 0.15)],
+                      rng.uniform(-math.pi / 12, math.pi / 12))
+        env.qpos("drawer")[:] = opening
+
+    def opening(self, env) -> float:
+        return float(env.qpos("drawer")[0])
+
+    def privileged(self, env):
+        cab, drawer = env.data.body("cabinet"), env.data.body("drawer")
+        R = cab.xmat.reshape(3, 3)
+        return {"drawer": {"opening": self.opening(env), "travel": DRAWER_TRAVEL},
+                "handle": {"pos": drawer.xpos + R @ [-HANDLE["stand_off"], 0, HANDLE["z"]],
+                           "quat": wxyz_to_xyzw(cab.xquat), "half_length": HANDLE["half_length"],
+                           "half_section": HANDLE["half_section"]},
+                "cabinet": {**_free(env, "cabinet"), "size": np.array(CABINET),
+                            "front": cab.xpos + R @ [-CABINET[0], 0, 0.07]},
+                "axis": -R[:, 0]}
+
+
+class OpenDrawer(_DrawerBase):
+    """open_drawer (motion_planner): the drawer starts closed; success when it is open by more than
+    10 cm. Needs a precise grasp of the handle and a pull along the slide. See _DrawerBase."""
+    name, category, max_steps = "open_drawer", "motion_planner", 8
+    open_at = 0.13
+
+    def reset(self, env, rng, spec):
+        self.place(env, rng, 0.0)
+
+    def success(self, env):
+        return self.opening(env) > self.open_at
+
+    def templates(self, colours):
+        return ["open the drawer", "grip the handle and pull the drawer open", "slide the drawer open"]
+
+
+class CloseDrawer(_DrawerBase):
+    """close_drawer (motion_planner): the drawer starts 11-15 cm open; success when it is closed to
+    within 1.5 cm. See _DrawerBase."""
+    name, category, max_steps = "close_drawer", "motion_planner", 6
+    closed_at = 0.01
+
+    def reset(self, env, rng, spec):
+        self.place(env, rng, rng.uniform(0.14, 0.18))
+
+    def success(self, env):
+        return env.held is None and self.opening(env) < self.closed_at
+
+    def templates(self, colours):
+        return ["close the drawer", "shut the drawer", "slide the drawer shut"]
+
+
+# --- turn_tap ---------------------------------------------------------------------------------------
+TAP = {"pillar_r": 0.025, "pillar_h": 0.10, "spindle_h": 0.02, "knob_r": 0.02, "knob_h": 0.03}  # (m)
+
+
+class TurnTap(Task):
+    """turn_tap (screw; the paper lists turn tap under multimodal, see "Deviations"): a tap (a pillar
+    with a spout) whose round handle (a 4 cm knob on a spindle, 13.5 cm above the table, with a
+    pointer stripe on top showing its angle) turns on a vertical hinge (+-120 deg, damped, with
+    friction). The knob is smooth (friction 0.05 for every contact), so brushing it with the arm
+    does not turn it: it has to be grasped and screwed, turning the gripper about its own axis.
+    Success when it has turned by more than 75 deg either way.
+    privileged(): tap {pos (base centre), quat (xyzw)}; knob {pos (centre, world), quat (xyzw),
+    angle (rad), radius, height}."""
+    name, category, max_steps = "turn_tap", "screw", 6
+    graspables = ("tap_knob",)
+    turned = math.radians(75)
+
+    def xml(self):
+        t, metal = TAP, (0.7, 0.72, 0.75, 1)
+        base = (_g("cylinder", (t["pillar_r"], t["pillar_h"] / 2), (0, 0, t["pillar_h"] / 2), "tap_pillar", rgba=metal)
+                + _g("box", (0.05, 0.012, 0.012), (-0.05, 0, t["pillar_h"] - 0.025), "tap_spout", rgba=metal))
+        z_knob = t["spindle_h"] + t["knob_h"] / 2
+        knob = (f'<body name="tap_knob" pos="0 0 {t["pillar_h"]}">'
+                f'<joint name="tap_knob" type="hinge" axis="0 0 1" range="-2.094 2.094" damping="0.5" '
+                f'frictionloss="0.3" armature="0.01"/>'
+                + _g("cylinder", (0.008, t["spindle_h"] / 2), (0, 0, t["spindle_h"] / 2), "tap_spindle", rgba=metal)
+                + _g("cylinder", (t["knob_r"], t["knob_h"] / 2), (0, 0, z_knob), "tap_knob", rgba=(0.8, 0.1, 0.1, 1),
+                     friction=0.05, extra='priority="1"')
+                + _g("box", (t["knob_r"] * 0.9, 0.004, 0.001), (0, 0, z_knob + t["knob_h"] / 2), "tap_pointer",
+                     bits=VISUAL, rgba=(1, 1, 1, 1)) + "</body>")
+        return f'<body name="tap" pos="0.55 0 0">{base}{knob}</body>'
+
+    def extra_xml(self):  # the spindle sits in its (static) pillar
+        return '<contact><exclude body1="tap" body2="tap_knob"/></contact>'
+
+    def reset(self, env, rng, spec):
+        xy = rng.uniform(OBJECT_REGION[0] + 0.03, OBJECT_REGION[1] - 0.03)
+        _place_static(env, "tap", xy, rng.uniform(-math.pi, math.pi))
+
+    def angle(self, env) -> float:
+        return float(env.qpos("tap_knob")[0])
+
+    def success(self, env):
+        return abs(self.angle(env)) > self.turned
+
+    def privileged(self, env):
+        knob = env.data.body("tap_knob")
+        z = TAP["spindle_h"] + TAP["knob_h"] / 2
+        return {"tap": _free(env, "tap"),
+                "knob": {"pos": knob.xpos + [0, 0, z], "quat": wxyz_to_xyzw(knob.xquat), "angle": self.angle(env),
+                         "radius": TAP["knob_r"], "height": TAP["knob_h"]}}
+
+    def templates(self, colours):
+        return ["turn the tap", "rotate the tap handle", "grasp the tap handle and turn it"]
+
+
 # ----------------------------------------------------------------------------------------------
 # Registry and module-level API
 # ----------------------------------------------------------------------------------------------
-TASKS: dict[str, Task] = {t.name: t for t in (ReachTarget(), PushButton(), PushButtons(), Tower())}
+TASKS: dict[str, Task] = {t.name: t for t in (
+    ReachTarget(), PushButton(), PushButtons(), Tower(), PickAndLift(), PickUpCup(), SlideBlockToTarget(),
+    PutKnifeOnChoppingBoard(), PutMoneyInSafe(), TakeMoneyOutSafe(), StackWine(), TakeUmbrellaOutOfUmbrellaStand(),
+    OpenDrawer(), CloseDrawer(), TurnTap())}
 for _t in TASKS.values():
     assert _t.category in CATEGORIES, _t.name
 TASK_SET_DEFINITIONS: dict[str, list[str]] = {

@@ -343,6 +343,30 @@ def test_expert_succeeds_on_seeded_episodes_of_every_variation_family(task):
                 assert len(r.actions) == expected  # a fixed, small number of macro-steps
 
 
+TABLETOP_STEPS = {"pick_and_lift": 3, "pick_up_cup": 3, "slide_block_to_target": 3,
+                  "put_knife_on_chopping_board": 5, "put_money_in_safe": 6, "take_money_out_safe": 4,
+                  "stack_wine": 5, "take_umbrella_out_of_umbrella_stand": 4, "open_drawer": 4,
+                  "close_drawer": 3, "turn_tap": 3}  # macro-steps of each tabletop expert
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", list(TABLETOP_STEPS))
+def test_tabletop_expert_succeeds_in_its_fixed_number_of_macro_steps(task):
+    """2 demo seeds per task in CI, 20 with HIVEFORMER_FULL=1 (100-seed rates: the expert table)."""
+    n = 20 if FULL else 2
+    env = sim.make(task, image_size=SIZE)
+    for i in range(n):
+        r = demos.run_expert(env, task, demos.demo_seed(0, i), 0)
+        assert r.success, (task, i, r.failure)
+        assert len(r.actions) == TABLETOP_STEPS[task]
+    env.close()
+
+
+def test_every_task_of_the_ten_task_set_has_an_expert():
+    assert demos.resolve_tasks(task_set="10tasks") == sim.TASK_SETS["10tasks"]
+    assert set(sim.TASKS) <= set(demos.EXPERTS)
+
+
 def test_generate_writes_layout_metadata_and_seeds(dataset):
     root, variations = dataset["root"], dataset["variations"]
     meta = json.loads((root / "push_buttons" / "metadata.json").read_text())

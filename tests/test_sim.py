@@ -397,3 +397,311 @@ def test_registry_categories_and_task_sets():
         assert sim.TASK_SETS["10tasks"] == sim.TASK_SET_DEFINITIONS["10tasks"]
     with pytest.raises(KeyError, match="unknown task set"):
         sim.TASK_SETS["nope"]
+
+
+# --- the tabletop tasks: pick_and_lift ... turn_tap -------------------------------------------------
+TABLETOP = ("pick_and_lift", "pick_up_cup", "slide_block_to_target", "put_knife_on_chopping_board",
+            "put_money_in_safe", "take_money_out_safe", "stack_wine", "take_umbrella_out_of_umbrella_stand",
+            "open_drawer", "close_drawer", "turn_tap")
+
+
+def put(env, body, pos, yaw=0.0, tilt=0.0):
+    """Teleport a free body (yaw about z, then tilt about its x), zero all velocities, refresh."""
+    q = sim.quat_mul(sim.yaw_quat(yaw), np.array([math.cos(tilt / 2), math.sin(tilt / 2), 0, 0]))
+    env.set_free_pose(body, pos, q)
+    env.data.qvel[:] = 0
+    mujoco.mj_forward(env.model, env.data)
+
+
+def in_frame(env, body, local):
+    """World position of a point given in a static body's frame."""
+    b = env.model.body(body)
+    return b.pos + sim.quat_to_mat(b.quat) @ np.asarray(local, float)
+
+
+def yaw_of_body(env, body):
+    R = sim.quat_to_mat(env.model.body(body).quat)
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+def set_joint(env, joint, value):
+    env.qpos(joint)[:] = value
+    mujoco.mj_forward(env.model, env.data)
+
+
+def check_pick_and_lift(env, ok):
+    target = env.privileged()["target"]["pos"]
+    put(env, "cube0", target + [0.02, 0, 0.01], yaw=0.4)
+    env._held = "cube0"
+    ok(True)
+    env._held = None
+    ok(False)  # at the target but not held
+    put(env, "cube0", target + [0, 0, 0.05])
+    env._held = "cube0"
+    ok(False)  # held, 5 cm from the target centre
+    put(env, "cube1", target)
+    env._held = "cube1"
+    ok(False)  # a distractor at the target
+
+
+def check_pick_up_cup(env, ok):
+    cup = env.privileged()["cups"][0]["pos"]
+    env._held = "cup0"
+    put(env, "cup0", [cup[0], cup[1], 0.12])
+    ok(True)
+    put(env, "cup0", [cup[0], cup[1], 0.08])
+    ok(False)  # held, not lifted high enough
+    env._held = "cup1"
+    put(env, "cup0", cup)
+    put(env, "cup1", [0.5, 0.0, 0.15])
+    ok(False)  # the other cup
+
+
+def check_slide_block(env, ok):
+    t = env.privileged()["target"]["pos"]
+    put(env, "block", t + [0.035, -0.035, 0.02], yaw=0.3)
+    ok(True)
+    put(env, "block", t + [0.06, 0, 0.02])
+    ok(False)  # centre outside the 10 cm square
+    put(env, "block", t + [0, 0, 0.1])
+    ok(False)  # above it, not on the table
+
+
+def check_knife(env, ok):
+    top, yaw = env.privileged()["board"]["pos"], yaw_of_body(env, "board")
+    u = np.array([math.cos(yaw), math.sin(yaw), 0])
+    on_board = top - 0.015 * u + [0, 0, sim.KNIFE_HANDLE[2]]  # the knife's extent centre on the board centre
+    put(env, "knife", on_board, yaw=yaw + math.pi)
+    ok(True)
+    env._held = "knife"
+    ok(False)  # still held
+    env._held = None
+    put(env, "knife", on_board, yaw=yaw + math.pi / 2)
+    ok(False)  # across the 18 cm board: 23 cm of knife stick out
+    put(env, "knife", [top[0], top[1] - 0.3, sim.KNIFE_HANDLE[2]], yaw=yaw)
+    ok(False)  # on the table
+
+
+def check_put_money(env, ok):
+    yaw = yaw_of_body(env, "safe")
+    shelf = sim.SAFE_SHELF + sim.MONEY[2]
+    put(env, "money", in_frame(env, "safe", [0.0, 0.02, shelf]), yaw=yaw)
+    ok(True)
+    env._held = "money"
+    ok(False)  # held
+    env._held = None
+    put(env, "money", in_frame(env, "safe", [-0.11, 0.0, shelf]), yaw=yaw)
+    ok(False)  # sticking out of the opening
+    put(env, "money", in_frame(env, "safe", [0.0, 0.0, sim.SAFE[2] + sim.MONEY[2]]), yaw=yaw)
+    ok(False)  # on the roof
+
+
+def check_take_money(env, ok):
+    yaw = yaw_of_body(env, "safe")
+    put(env, "money", in_frame(env, "safe", [-0.12, 0.0, sim.SAFE_SHELF + sim.MONEY[2]]), yaw=yaw)
+    ok(False)  # half out
+    put(env, "money", in_frame(env, "safe", [-0.3, 0.0, sim.MONEY[2]]), yaw=yaw)
+    ok(True)  # on the table in front of the safe
+    env._held = "money"
+    put(env, "money", in_frame(env, "safe", [-0.25, 0.0, 0.3]))
+    ok(True)  # lifted out
+
+
+def check_stack_wine(env, ok):
+    rack = env.privileged()["rack"]
+    for slot in rack["slots"]:
+        put(env, "bottle", slot)
+        ok(True)
+    between = in_frame(env, "rack", [0, 0.05, sim.RACK_BASE])
+    put(env, "bottle", between)
+    ok(False)  # on the wall between two slots
+    put(env, "bottle", rack["slots"][1] + [0, 0, 0.03], tilt=math.pi / 2)
+    ok(False)  # lying across the slot
+    put(env, "bottle", rack["slots"][1])
+    env._held = "bottle"
+    ok(False)  # still held
+    env._held = None
+    put(env, "bottle", in_frame(env, "rack", [0, 0.3, 0]))
+    ok(False)  # beside the rack
+
+
+def check_umbrella(env, ok):
+    stand = env.privileged()["stand"]
+    put(env, "umbrella", [stand["pos"][0], stand["pos"][1], stand["rim"] + 0.02])
+    ok(True)
+    put(env, "umbrella", [stand["pos"][0], stand["pos"][1], stand["rim"] - 0.02])
+    ok(False)  # tip still inside the stand
+
+
+def check_open_drawer(env, ok):
+    set_joint(env, "drawer", 0.14)
+    ok(True)
+    set_joint(env, "drawer", 0.12)
+    ok(False)
+
+
+def check_close_drawer(env, ok):
+    set_joint(env, "drawer", 0.005)
+    ok(True)
+    env._held = "drawer"
+    ok(False)  # closed, but the hand still holds the handle
+    env._held = None
+    set_joint(env, "drawer", 0.02)
+    ok(False)
+
+
+def check_turn_tap(env, ok):
+    for angle, expected in ((1.4, True), (-1.4, True), (1.2, False), (-1.2, False)):
+        set_joint(env, "tap_knob", angle)
+        ok(expected)
+
+
+GOAL_CHECKS = {"pick_and_lift": check_pick_and_lift, "pick_up_cup": check_pick_up_cup,
+               "slide_block_to_target": check_slide_block, "put_knife_on_chopping_board": check_knife,
+               "put_money_in_safe": check_put_money, "take_money_out_safe": check_take_money,
+               "stack_wine": check_stack_wine, "take_umbrella_out_of_umbrella_stand": check_umbrella,
+               "open_drawer": check_open_drawer, "close_drawer": check_close_drawer, "turn_tap": check_turn_tap}
+
+
+@pytest.mark.parametrize("task", TABLETOP)
+def test_tabletop_task_success_fires_in_its_goal_state_only(task):
+    env = sim.make(task, image_size=16, render_depth=False)
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        assert not env.task.success(env), "the initial state must not be a success"
+        step = []
+
+        def ok(expected):
+            step.append(expected)
+            assert env.task.success(env) == expected, f"check {len(step)} of {task}, seed {seed}"
+
+        GOAL_CHECKS[task](env, ok)
+        env._held = None
+    env.close()
+
+
+def numbers(tree) -> np.ndarray:
+    """Every number in a nested dict / list of the privileged state, flattened."""
+    if isinstance(tree, dict):
+        return np.concatenate([numbers(v) for v in tree.values()] or [np.zeros(0)])
+    if isinstance(tree, (list, tuple)):
+        return np.concatenate([numbers(v) for v in tree] or [np.zeros(0)])
+    if isinstance(tree, str) or tree is None:
+        return np.zeros(0)
+    return np.asarray(tree, float).reshape(-1)
+
+
+@pytest.mark.parametrize("task", TABLETOP)
+def test_tabletop_objects_rest_still_and_placement_differs_per_seed(task):
+    """Free objects neither drift nor jitter over 1 s of physics after reset; the privileged state
+    (object poses, fixtures, joint positions) differs between two seeds."""
+    env = sim.make(task, image_size=16, render_depth=False)
+    m = env.model
+    free = [m.body(m.jnt_bodyid[j]).name for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    states = []
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        states.append(numbers(env.task.privileged(env)))
+        start = {b: env.data.body(b).xpos.copy() for b in free}
+        for _ in range(500):
+            mujoco.mj_step(m, env.data)
+        for b in free:
+            assert np.linalg.norm(env.data.body(b).xpos - start[b]) < 1e-3, b
+        assert np.abs(env.data.qvel[8:]).max() < 1e-2  # task objects at rest (after the arm and fingers)
+    assert states[0].shape == states[1].shape and np.abs(states[0] - states[1]).max() > 0.01
+    env.close()
+
+
+def test_safe_hides_the_money_inside_from_the_right_shoulder_camera():
+    """Pixels whose depth changes when the money is taken away = the money's visible pixels. On the
+    shelf inside the safe it is invisible to the right shoulder camera (the safe is turned away
+    from it; the left one catches at most a few pixels through the opening); in front of the safe
+    both cameras see it."""
+    env = sim.make("take_money_out_safe", image_size=96, cameras=("left_shoulder", "right_shoulder"))
+
+    def visible():
+        with_money = env._observe()["depth"]
+        pose = env.qpos("money").copy()
+        put(env, "money", [0.0, 0.0, -0.5])  # under the table
+        without = env._observe()["depth"]
+        env.qpos("money")[:] = pose
+        mujoco.mj_forward(env.model, env.data)
+        return (np.abs(with_money - without) > 1e-3).sum(axis=(1, 2))  # (K,) pixels
+
+    for seed in range(4):
+        env.reset(seed=seed)
+        left, right = visible()
+        assert right == 0, (seed, left, right)
+        put(env, "money", in_frame(env, "safe", [-0.3, 0.0, sim.MONEY[2]]), yaw=yaw_of_body(env, "safe"))
+        assert min(visible()) > 20
+    env.close()
+
+
+def test_umbrella_grasp_needs_the_fingers_above_the_rim():
+    """Precision: closing with the fingertips 1 cm below the stand's rim, the fingers stop on the tube
+    and the umbrella stays; 1 cm above it, the umbrella is lifted out."""
+    env = sim.make("take_umbrella_out_of_umbrella_stand", image_size=16, render_depth=False)
+    for offset, lifted in ((-0.01, False), (0.01, True)):
+        env.reset(seed=0)
+        p = env.privileged()
+        grasp = p["umbrella"]["handle"].copy()
+        grasp[2] = p["stand"]["rim"] + 0.015 + offset  # fingertips 15 mm below the TCP
+        for z, g in ((0.08, 1), (0, 0), (0.09, 0), (0.18, 0)):
+            _, r, term, _, info = env.step([*(grasp + [0, 0, z]), *down(), g])
+        assert info["success"] == lifted and (env.held == "umbrella") == lifted
+    env.close()
+
+
+def test_cup_can_be_lifted_by_its_body_or_by_its_rim():
+    """Multimodal: two different grasps of the red cup both succeed."""
+    env = sim.make("pick_up_cup", image_size=16, render_depth=False)
+    for mode in ("body", "rim"):
+        env.reset(seed=2)
+        cup = env.privileged()["cups"][0]
+        if mode == "body":
+            grasp = cup["pos"] + [0, 0, cup["height"] / 2]
+        else:  # one finger inside the cup, one outside, closing on the +y wall near the rim
+            grasp = cup["pos"] + [0, cup["radius"] - cup["wall"] / 2, cup["height"] - 0.02]
+        for z, g in ((0.1, 1), (0, 0), (0.15, 0)):
+            _, r, term, _, info = env.step([*(grasp + [0, 0, z]), *down(), g])
+        assert info["success"], mode
+    env.close()
+
+
+@pytest.mark.slow
+def test_random_actions_essentially_never_solve_the_tabletop_tasks():
+    """The random macro-steps of test_random_actions_essentially_never_succeed, 2 episodes per task in
+    CI, 100 with HIVEFORMER_FULL=1 (then at most 5 %: a drawer sticking out 14-18 cm is pushed shut
+    by chance in ~3 % of the episodes, the other tasks measured 0-1 %)."""
+    n = 100 if FULL else 2
+    for t, name in enumerate(TABLETOP):
+        rng = np.random.default_rng(t)
+        env = sim.make(name, image_size=16, render_depth=False)
+        wins = 0
+        for ep in range(n):
+            env.reset(seed=ep)
+            while True:
+                quat = down(rng.uniform(-3, 3)) if rng.random() < 0.75 else rng.normal(size=4)
+                pos = rng.uniform([0.25, -0.4, 0.0], [0.75, 0.4, 0.4])
+                _, r, term, trunc, _ = env.step([*pos, *quat, float(rng.random() < 0.5)])
+                if term or trunc:
+                    wins += r > 0
+                    break
+        env.close()
+        print(f"random actions on {name}: {wins}/{n} successes ({100 * wins / n:.1f} %)")
+        assert wins <= max(1, 0.05 * n)
+
+
+def test_ten_task_set_resolves_and_every_category_has_a_task():
+    ten = sim.TASK_SETS["10tasks"]
+    assert ten == sim.TASK_SET_DEFINITIONS["10tasks"] and len(ten) == 10
+    assert all(t in sim.TASKS for t in ten)
+    assert {t.category for t in sim.TASKS.values()} == set(sim.CATEGORIES)
+    assert sim.TASKS["turn_tap"].category == "screw" and sim.TASKS["stack_wine"].category == "planning"
+    for name in TABLETOP:
+        task = sim.TASKS[name]
+        assert task.n_variations == 1 and sim.variation_ids(name, "test") == [0]
+        synth = sim.instructions(name, 0)
+        assert len(synth) >= 3 and len(set(synth)) == len(synth)
+        assert sim.instructions(name, {}, kind="corrupted") == synth  # no colour words to swap
+        assert task.max_steps >= 6

@@ -9,7 +9,7 @@ cell and its traceback in the message. Every notebook ends with an exercise whos
 the student's function with the project's implementation on random inputs.
 
 Budget: the seven notebooks together under 5 minutes of wall time on the 2-core development machine;
-measured 168 s for all seven (11-44 s each) while other jobs kept the load average near 5. Executing
+measured 105-168 s for all seven (7-44 s each) while other jobs kept the load average at 4-5. Executing
 them is the slow part (marked slow); HIVEFORMER_FULL=1 runs the normal sizes (about 2-4 minutes for
 each of 05-07 alone).
 """

@@ -1098,7 +1098,7 @@ CUP_RADIUS, CUP_HEIGHT, CUP_WALL = 0.04, 0.09, 0.006  # outer radius, height, wa
 
 class PickUpCup(Task):
     """pick_up_cup (multimodal): a red cup and a cup of another random colour (8 cm wide, 9 cm tall:
-    a tube of 12 wall boxes on a thin bottom disc). Success when the red cup is held with its bottom
+    a tube of 12 wall boxes on a bottom disc, which alone touches the table). Success when the red cup is held with its bottom
     more than 10 cm above the table. It can be grasped around its body (the cup fits the 11 cm
     opening) or by its rim (one finger inside, one outside): several ways to solve it.
     privileged(): cups [{colour, pos (bottom centre), quat (xyzw), radius (outer), height, wall}]
@@ -1109,8 +1109,8 @@ class PickUpCup(Task):
 
     def xml(self):
         return "".join(f'<body name="cup{i}" pos="0.5 {0.2 * i} 0"><joint name="cup{i}" type="free"/>'
-                       + _tube(f"cup{i}_wall", CUP_RADIUS - CUP_WALL, CUP_WALL, 0, CUP_HEIGHT)
-                       + _g("cylinder", (CUP_RADIUS - CUP_WALL, 0.003), (0, 0, 0.004), f"cup{i}_bottom") + "</body>"
+                       + _tube(f"cup{i}_wall", CUP_RADIUS - CUP_WALL, CUP_WALL, 0.002, CUP_HEIGHT)
+                       + _g("cylinder", (CUP_RADIUS - 0.002, 0.003), (0, 0, 0.003), f"cup{i}_bottom") + "</body>"
                        for i in range(2))
 
     def reset(self, env, rng, spec):

@@ -671,8 +671,9 @@ def test_cup_can_be_lifted_by_its_body_or_by_its_rim():
 @pytest.mark.slow
 def test_random_actions_essentially_never_solve_the_tabletop_tasks():
     """The random macro-steps of test_random_actions_essentially_never_succeed, 2 episodes per task in
-    CI, 100 with HIVEFORMER_FULL=1 (then at most 5 %: a drawer sticking out 14-18 cm is pushed shut
-    by chance in ~3 % of the episodes, the other tasks measured 0-1 %)."""
+    CI, 100 with HIVEFORMER_FULL=1: then at most 3 % each, except close_drawer (at most 8 %): the
+    arm sweeping the drawer that sticks out 14-18 cm towards it pushes it shut by chance (measured:
+    26 of 1000 episodes); the other tasks measured 0-1 %."""
     n = 100 if FULL else 2
     for t, name in enumerate(TABLETOP):
         rng = np.random.default_rng(t)
@@ -689,7 +690,7 @@ def test_random_actions_essentially_never_solve_the_tabletop_tasks():
                     break
         env.close()
         print(f"random actions on {name}: {wins}/{n} successes ({100 * wins / n:.1f} %)")
-        assert wins <= max(1, 0.05 * n)
+        assert wins <= max(1, (0.08 if name == "close_drawer" else 0.03) * n)
 
 
 def test_ten_task_set_resolves_and_every_category_has_a_task():

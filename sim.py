@@ -15,7 +15,7 @@ Commands
     python sim.py --bench                                          # median observation / macro-step time
     python -m pytest tests/test_sim.py
 
-API (see /tmp/contract.md, "sim.py"):
+API (what demos.py, train.py, evaluate.py and robot.py rely on):
     env = sim.make("push_buttons", image_size=128, cameras=sim.CAMERAS, render_depth=True,
                    record_dense=False)
     obs, info = env.reset(seed=0, options={"variation": 3})     # id, or {"buttons": ["red", "azure"]}
@@ -33,7 +33,7 @@ Frames and conventions
     * Cameras: intrinsics/extrinsics in the OpenCV convention (x right, y down, z forward),
       extrinsics camera-to-world; pixel (u, v) = (column, row); principal point ((W-1)/2, (H-1)/2);
       depth = planar z in metres; pcd[k, v, u] = world point of that pixel.
-Additions to the contract (documented here)
+Further details of the API
     * render_depth=False omits "depth" and "pcd" from observations.
     * info["dense"]["gripper_open"] is the *commanded* gripper state at each control tick (20 Hz);
       it changes at the first tick of the gripper phase, while the arm holds still.

@@ -651,10 +651,9 @@ def test_record_on_sim_writes_a_loadable_episode_whose_keyframes_are_the_experts
     assert summary["success"] is True and summary["steps"] == T
 
 
-def check_finetune_loop_with_train_py(tmp_path):
-    """NOT collected by pytest (no test_ prefix): the lead wires it up once train.py is in.
-
-    The paper's real-robot loop (Sec. 5.4, Table 6), on the sim backend in the real camera layout
+@pytest.mark.slow
+def test_finetune_loop_record_pretrain_finetune_and_run_on_sim_backend(tmp_path):
+    """The paper's real-robot loop (Sec. 5.4, Table 6), on the sim backend in the real camera layout
     (K=2 side cameras): record "simulation" demos with robot.py --record, pretrain a tiny model on
     them, record "real" demos of other variations, finetune with train.py --init-from --data, and
     run the finetuned checkpoint through robot.py."""

@@ -36,6 +36,22 @@ def down(yaw: float = 0.0) -> np.ndarray:
     return np.array([c, s, 0.0, 0.0])
 
 
+def random_rollout_wins(env, rng, n: int, variation=lambda ep: 0) -> int:
+    """Successes of n episodes of random actions: positions over the object area, the gripper
+    pointing down with a random yaw (3 in 4 steps) or a random quaternion, random open/close."""
+    wins = 0
+    for ep in range(n):
+        env.reset(seed=ep, options={"variation": variation(ep)})
+        while True:
+            quat = down(rng.uniform(-3, 3)) if rng.random() < 0.75 else rng.normal(size=4)
+            pos = rng.uniform([0.25, -0.4, 0.0], [0.75, 0.4, 0.4])
+            _, r, term, trunc, _ = env.step([*pos, *quat, float(rng.random() < 0.5)])
+            if term or trunc:
+                wins += r > 0
+                break
+    return wins
+
+
 def quat_angle_deg(q1_xyzw, q2_xyzw) -> float:
     dot = abs(float(np.dot(q1_xyzw, q2_xyzw)) / (np.linalg.norm(q1_xyzw) * np.linalg.norm(q2_xyzw)))
     return math.degrees(2 * math.acos(min(1.0, dot)))
@@ -318,16 +334,7 @@ def test_random_actions_essentially_never_succeed():
     for name in ("reach_target", "push_button", "push_buttons", "tower"):
         env = sim.make(name, image_size=16, render_depth=False)
         ids = sim.variation_ids(name, "train")
-        wins = 0
-        for ep in range(n):
-            env.reset(seed=ep, options={"variation": ids[(7 * ep) % len(ids)]})  # all lengths
-            while True:
-                quat = down(rng.uniform(-3, 3)) if rng.random() < 0.75 else rng.normal(size=4)
-                pos = rng.uniform([0.25, -0.4, 0.0], [0.75, 0.4, 0.4])
-                _, r, term, trunc, _ = env.step([*pos, *quat, float(rng.random() < 0.5)])
-                if term or trunc:
-                    wins += r > 0
-                    break
+        wins = random_rollout_wins(env, rng, n, lambda ep: ids[(7 * ep) % len(ids)])  # all lengths
         env.close()
         print(f"random actions on {name}: {wins}/{n} successes ({100 * wins / n:.1f} %)")
         assert wins <= max(1, 0.03 * n)
@@ -678,16 +685,7 @@ def test_random_actions_essentially_never_solve_the_tabletop_tasks():
     for t, name in enumerate(TABLETOP):
         rng = np.random.default_rng(t)
         env = sim.make(name, image_size=16, render_depth=False)
-        wins = 0
-        for ep in range(n):
-            env.reset(seed=ep)
-            while True:
-                quat = down(rng.uniform(-3, 3)) if rng.random() < 0.75 else rng.normal(size=4)
-                pos = rng.uniform([0.25, -0.4, 0.0], [0.75, 0.4, 0.4])
-                _, r, term, trunc, _ = env.step([*pos, *quat, float(rng.random() < 0.5)])
-                if term or trunc:
-                    wins += r > 0
-                    break
+        wins = random_rollout_wins(env, rng, n)
         env.close()
         print(f"random actions on {name}: {wins}/{n} successes ({100 * wins / n:.1f} %)")
         assert wins <= max(1, (0.08 if name == "close_drawer" else 0.03) * n)

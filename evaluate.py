@@ -96,21 +96,19 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def stats(episodes: list[dict], n_seeds_rates: list[float] | None = None) -> dict:
+def stats(episodes: list[dict]) -> dict:
     """STATS of the module docstring for a list of episode records."""
     n = len(episodes)
     k = sum(e["success"] for e in episodes)
     failures: dict[str, int] = {}
     by_var: dict[str, list[int]] = {}
+    per_seed: dict[int, list[bool]] = {}
     for e in episodes:
         if not e["success"]:
             failures[e["failure"]] = failures.get(e["failure"], 0) + 1
-        key = str(e["variation"])
-        s_n = by_var.setdefault(key, [0, 0])
+        s_n = by_var.setdefault(str(e["variation"]), [0, 0])
         s_n[0] += int(e["success"])
         s_n[1] += 1
-    per_seed = {}
-    for e in episodes:
         per_seed.setdefault(e["seed_group"], []).append(e["success"])
     rates = [float(np.mean(v)) for _, v in sorted(per_seed.items())]
     seconds = float(sum(e["seconds"] for e in episodes))

@@ -884,7 +884,7 @@ def train(cfg: TrainConfig) -> Path:
     end = min(cfg.iterations, start + cfg.stop_after) if cfg.stop_after else cfg.iterations
     bar = tqdm(total=cfg.iterations, initial=start, disable=not dist.main, desc="train", dynamic_ncols=True)
     metrics = run_dir / "metrics.jsonl"
-    window, t_window, t_train = [], time.perf_counter(), 0.0
+    window, t_window, cpu_window, t_train = [], time.perf_counter(), time.process_time(), 0.0
     it = start
     net.train()
     while it < end:
@@ -906,11 +906,12 @@ def train(cfg: TrainConfig) -> Path:
             record = {"iteration": it, "lr": lr_at(it - 1, cfg),
                       **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
                       "it_per_s": len(window) / max(time.perf_counter() - t_window, 1e-9),
+                      "cpu_s_per_it": (time.process_time() - cpu_window) / len(window),  # all threads: robust to a busy machine
                       "train_seconds": round(t_train, 2), **peak_memory_mb(device)}
             bar.set_postfix(loss=f"{record['loss']:.4f}")
             if dist.main:
                 log_line(metrics, record)
-            window, t_window = [], time.perf_counter()
+            window, t_window, cpu_window = [], time.perf_counter(), time.process_time()
         if it % cfg.checkpoint_every == 0 or it == end or (cfg.keep_every and it % cfg.keep_every == 0):
             checkpoint(run_dir, net, optimizer, it, config, cfg, dist)
         if cfg.eval_every and it % cfg.eval_every == 0 and it < cfg.iterations:
@@ -918,7 +919,7 @@ def train(cfg: TrainConfig) -> Path:
                 periodic_eval(net, config, encoder, cfg, it, metrics, device)
             dist.barrier()
             net.train()
-            t_window = time.perf_counter()
+            t_window, cpu_window = time.perf_counter(), time.process_time()
     bar.close()
 
     if dist.main and it >= cfg.iterations and cfg.eval_episodes > 0:  # the other ranks are done

@@ -276,10 +276,14 @@ def rollout(env, policy: Policy, episode: dict, record: bool = False) -> dict:
 
 
 def heatmap_overlay(rgb: np.ndarray, heat: np.ndarray | None, vmax: float) -> np.ndarray:
-    """rgb (H,W,3) uint8 with the heatmap (H,W) blended in red (alpha proportional to mass)."""
+    """rgb (H,W,3) uint8 with the heatmap (H,W) blended in red: alpha ~ sqrt(heat / vmax), dilated
+    by one pixel, so that a peak a few pixels wide stays visible."""
     img = rgb.astype(np.float32)
     if heat is not None and vmax > 0:
-        a = np.clip(heat / vmax, 0, 1)[..., None] * 0.75  # (H,W,1)
+        a = np.sqrt(np.clip(heat / vmax, 0, 1))
+        p = np.pad(a, 1)
+        a = np.max([p[i:i + a.shape[0], j:j + a.shape[1]] for i in range(3) for j in range(3)], axis=0)  # 3x3 max
+        a = a[..., None] * 0.8  # (H,W,1)
         img = img * (1 - a) + np.array([255.0, 0, 0]) * a
     return img.clip(0, 255).astype(np.uint8)
 

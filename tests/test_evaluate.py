@@ -163,3 +163,15 @@ def test_mean_and_std_over_seeds(ckpt, tmp_path):
     assert st["n_episodes"] == 2 and len(st["per_seed"]) == 2
     assert st["mean"] == pytest.approx(np.mean(st["per_seed"])) and res["seeds"] == [0, 1]
     assert set(st) >= {"n_episodes", "successes", "success_rate", "ci95", "failures", "seconds"}
+
+
+def test_heatmap_overlay_shows_a_one_pixel_peak_on_its_3x3_neighbourhood_only():
+    rgb = np.full((9, 9, 3), 100, np.uint8)
+    heat = np.zeros((9, 9))
+    heat[4, 4] = 1.0
+    heat[0, 0] = 0.01  # 1% of the peak: alpha sqrt(0.01) * 0.8 = 0.08, still visible
+    out = evaluate.heatmap_overlay(rgb, heat, vmax=1.0).astype(int)
+    red = out[..., 0] - out[..., 1]  # > 0 where red was blended in
+    assert (np.abs(red[3:6, 3:6] - 0.8 * 255) <= 1).all()  # alpha 0.8 on the dilated peak: (255 - 0) * 0.8 + 0
+    assert red[0, 0] > 0 and red[1, 1] > 0 and red[2, 2] == 0 and red[8, 8] == 0
+    assert (evaluate.heatmap_overlay(rgb, None, 1.0) == rgb).all()

@@ -207,10 +207,13 @@ PRESETS: dict[str, dict] = {
     # The optimiser of the authors' released code (REFERENCE.md section 2).
     "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
     # CPU recipe: <= 30 minutes on 2 cores for demos + training + evaluation of push_buttons.
+    # 5 evenly spaced training variations (ids 0, 25, 50, 74, 99) x 100 demos: measured side by
+    # side, 10 variations x 100 demos reached 55 % seen success at 2000 iterations, these 5 90 %
+    # (README, "Measured figures"). A seen/unseen evaluation every 500 iterations is the learning curve.
     "quick": dict(
-        image_size=64, n_variations=10, demos_per_variation=10,
-        iterations=2000, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
-        schedule="cosine", checkpoint_every=250, eval_episodes=50,
+        image_size=64, n_variations=5, demos_per_variation=100,
+        iterations=3000, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
+        schedule="cosine", checkpoint_every=500, eval_every=500, eval_every_episodes=20, eval_episodes=100,
     ),
     # Seconds long: tests and notebooks.
     "tiny": dict(

@@ -35,8 +35,8 @@ Design:
 Deviations from the paper:
 - Gradient-norm clipping (5.0, as the authors' later re-implementation) in every preset; the
   paper does not mention it.
-- The `quick` preset is a CPU recipe of ours (64 px images, 5 of the 100 training variations,
-  batch 8, 3000 iterations, higher learning rate with warm-up and cosine decay); the `paper` preset is the paper's settings, and
+- The `quick` preset is a CPU recipe of ours (64 px images, 5 of the 100 training variations
+  with 200 demos each, batch 8, 5000 iterations, higher learning rate with warm-up and cosine decay); the `paper` preset is the paper's settings, and
   `paper_code` the optimiser of the authors' released code (AdamW 1e-3, wd 5e-4).
 - Colour jitter is brightness/contrast/saturation only (no hue: hue jitter would change which
   colour a button is, which the instruction refers to).
@@ -207,9 +207,10 @@ PRESETS: dict[str, dict] = {
     # The optimiser of the authors' released code (REFERENCE.md section 2).
     "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
     # CPU recipe: <= 30 minutes on 2 cores for demos + training + evaluation of push_buttons.
-    # 5 evenly spaced training variations (ids 0, 25, 50, 74, 99) x 100 demos: measured side by
-    # side, 10 variations x 100 demos reached 55 % seen success at 2000 iterations, these 5 90 %
-    # (README, "Measured figures"). A seen/unseen evaluation every 500 iterations is the learning curve.
+    # 5 evenly spaced training variations (ids 0, 25, 50, 74, 99) x 200 demos, 5000 iterations:
+    # 23 min and 95 % seen success measured here. 10 variations x 100 demos x 3000 iterations
+    # reached 72 %, 5 x 100 x 3000 88 % / 77 % (seeds 0 / 1): README, "Measured figures".
+    # A seen / unseen evaluation every 500 iterations is the learning curve in metrics.jsonl.
     "quick": dict(
         image_size=64, n_variations=5, demos_per_variation=200,
         iterations=5000, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,

@@ -36,8 +36,9 @@ Deviations from the paper:
 - Gradient-norm clipping (5.0, as the authors' later re-implementation) in every preset; the
   paper does not mention it.
 - The `quick` preset is a CPU recipe of ours (64 px images, 5 of the 100 training variations
-  with 200 demos each, batch 8, 5000 iterations, higher learning rate with warm-up and cosine decay); the `paper` preset is the paper's settings, and
-  `paper_code` the optimiser of the authors' released code (AdamW 1e-3, wd 5e-4).
+  with 200 demos each, batch 8, 5000 iterations, higher learning rate with warm-up and cosine
+  decay); the `paper` preset is the paper's settings, and `paper_code` the optimiser of the
+  authors' released code (AdamW 1e-3, wd 5e-4).
 - Colour jitter is brightness/contrast/saturation only (no hue: hue jitter would change which
   colour a button is, which the instruction refers to).
 """
@@ -208,7 +209,7 @@ PRESETS: dict[str, dict] = {
     "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
     # CPU recipe: <= 30 minutes on 2 cores for demos + training + evaluation of push_buttons.
     # 5 evenly spaced training variations (ids 0, 25, 50, 74, 99) x 200 demos, 5000 iterations:
-    # 23 min and 95 % seen success measured here. 10 variations x 100 demos x 3000 iterations
+    # 22-23 min and 95 % / 98 % seen success (seeds 0 / 1) measured here. 10 variations x 100 demos x 3000 iterations
     # reached 72 %, 5 x 100 x 3000 88 % / 77 % (seeds 0 / 1): README, "Measured figures".
     # A seen / unseen evaluation every 500 iterations is the learning curve in metrics.jsonl.
     "quick": dict(

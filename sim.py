@@ -237,11 +237,17 @@ def _arm_xml() -> str:
     return base + body + gripper + closing + "</body>"
 
 
+# The shoulder cameras frame the object region (OBJECT_REGION) with the gripper above it, as
+# RLBench's shoulder cameras frame its workspace: a 4 cm button is ~5 px wide at 64 px.
+SHOULDER_POS = np.array([0.2, 0.5, 0.7])  # left shoulder camera (robot's left = +y); the right one mirrors y
+SHOULDER_LOOK = (0.52, 0.0, 0.0)  # the point both shoulder cameras look at
+SHOULDER_FOVY = 42.0  # their vertical field of view (deg)
+
+
 def _scene_xml(task: "Task", height: int, width: int) -> str:
-    lo_s = np.array([0.05, 0.6, 0.85])  # left shoulder (robot's left = +y)
-    look = (0.5, 0.0, 0.05)
+    lo_s, look = SHOULDER_POS, SHOULDER_LOOK
     cams = "".join(
-        f'<camera name="{n}" pos="{_fmt(p)}" xyaxes="{_look_at_xyaxes(p, look)}" fovy="50"/>'
+        f'<camera name="{n}" pos="{_fmt(p)}" xyaxes="{_look_at_xyaxes(p, look)}" fovy="{SHOULDER_FOVY:g}"/>'
         for n, p in (("left_shoulder", lo_s), ("right_shoulder", lo_s * [1, -1, 1])))
     tx, ty = TABLE_X, TABLE_Y
     table = (f'<geom name="table" type="box" size="{(tx[1] - tx[0]) / 2} {(ty[1] - ty[0]) / 2} 0.02" '

@@ -65,6 +65,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -274,6 +275,10 @@ def _hub_reachable(timeout: float, repo: str = CLIP_NAME) -> bool:
     return bool(answer and answer[0])
 
 
+class EncoderUnavailable(RuntimeError):
+    """The requested text encoder cannot be loaded here (e.g. CLIP without its weights or the hub)."""
+
+
 class TextEncoder:
     """Frozen instruction encoder giving per-token features x~_l (the input of Eq. 1).
 
@@ -321,10 +326,15 @@ class TextEncoder:
             if path is not None:
                 raise ValueError(f"no CLIP text model/tokenizer in {path!r}: {e}") from e
             if not _hub_reachable(timeout):
-                raise RuntimeError(f"{CLIP_NAME} is not in the local Hugging Face cache and the hub is "
-                                   f"unreachable within {timeout}s (use the 'minilm' encoder)") from e
-            tok = transformers.CLIPTokenizer.from_pretrained(src)
-            model = transformers.CLIPTextModel.from_pretrained(src)
+                raise EncoderUnavailable(
+                    f"the CLIP text encoder {CLIP_NAME} is not in the local Hugging Face cache and the hub is "
+                    f"unreachable within {timeout}s; download it once where the hub is reachable (it is cached "
+                    f"under ~/.cache/huggingface) or choose --text-encoder minilm") from e
+            try:
+                tok = transformers.CLIPTokenizer.from_pretrained(src)
+                model = transformers.CLIPTextModel.from_pretrained(src)
+            except OSError as e2:
+                raise EncoderUnavailable(f"the CLIP text encoder {CLIP_NAME} could not be downloaded: {e2}") from e2
         self.name, self.source, self.tokenizer = "clip", src, tok
         self.model = model.eval().requires_grad_(False).to(self.device)
         self.dim = model.config.hidden_size
@@ -965,10 +975,82 @@ def bench(cfg: ModelConfig, batch_size: int = 8, steps: int = 6, repeats: int = 
         for t in range(steps):
             model.step(cache, {k: ep[k][:, t] for k in ("rgb", "pcd", "gripper_map")})
         ep_times.append(time.perf_counter() - t0)
+    model.train()
     return {"step_s": float(np.median(times[1:])), "forward_s": float(np.median(fwd[1:])),
             "all_steps_s": [round(t, 3) for t in times[1:]],
             "cpu_s": float(np.median(cpus[1:])), "peak_rss_gb": peak_gb,
-            "episode_inference_s": float(np.median(ep_times)), "parameters": count_parameters(model)["total"]}
+            "episode_inference_s": float(np.median(ep_times)), "parameters": count_parameters(model)["total"],
+            "step_gflop": step_flops(model, batch) / 1e9, "matmul_gflops": matmul_gflops(),
+            "parts_s": profile_parts(model, batch, repeats)}
+
+
+def step_flops(model: "Hiveformer", batch: dict[str, torch.Tensor]) -> float:
+    """FLOPs of one forward + loss + backward (torch.utils.flop_counter: matmuls, convolutions, attention)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = compute_loss(model(batch), batch, model.cfg)
+        loss.backward()
+    model.zero_grad(set_to_none=True)
+    return float(counter.get_total_flops())
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
+    """This machine's float32 matmul throughput at the current thread count (GFLOP/s, best of 3):
+    the yardstick for the fraction of peak a training step achieves."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            a @ b
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n ** 3 * repeats / best / 1e9
+
+
+def profile_parts(model: "Hiveformer", batch: dict[str, torch.Tensor], repeats: int = 3) -> dict[str, float]:
+    """Median forward + backward seconds of each part of a training step, each part run alone on the
+    inputs it receives in the full step (captured by forward hooks), its backward from a random
+    output gradient. Parts: the UNet encoder (Eq. 2), the transformer (Eq. 4-6), the position
+    decoder and the rotation head (Eq. 7); "rest" = the full step minus their sum (embeddings,
+    masking, softmax, loss, gathers, AdamW)."""
+    parts = {"encoder": model.encoder, "transformer": model.layers, "decoder": model.decoder, "rot_head": model.rot_head}
+    captured: dict[str, list] = {}
+    hooks = []
+    for name, mod in parts.items():
+        subs = list(mod) if isinstance(mod, nn.ModuleList) else [mod]
+        for i, sub in enumerate(subs):
+            def hook(m, args, kwargs, key=f"{name}.{i}"):
+                captured[key] = (m, [a.detach() if torch.is_tensor(a) else a for a in args],
+                                 {k: v.detach() if torch.is_tensor(v) else v for k, v in kwargs.items()})
+            hooks.append(sub.register_forward_pre_hook(hook, with_kwargs=True))
+    compute_loss(model(batch), batch, model.cfg)[0].backward()
+    for h in hooks:
+        h.remove()
+    model.zero_grad(set_to_none=True)
+
+    def leaf(a, grad: bool):  # a fresh leaf (needing a gradient, as inside the step) of a captured input
+        if isinstance(a, list):
+            return [leaf(x, grad) for x in a]
+        return a.clone().requires_grad_(grad) if torch.is_tensor(a) and a.is_floating_point() else a
+
+    def run(m, args, kwargs, grad: bool):
+        out = m(*[leaf(a, grad) for a in args], **kwargs)
+        outs = [o for o in (out if isinstance(out, tuple) else (out,)) for o in (o if isinstance(o, list) else [o])]
+        torch.autograd.backward(outs, [torch.randn_like(o) for o in outs])
+
+    result = {}
+    for name in parts:
+        calls = [v for k, v in captured.items() if k.split(".")[0] == name]
+        times = []
+        for _ in range(repeats + 1):
+            t0 = time.perf_counter()
+            for m, args, kwargs in calls:
+                run(m, args, kwargs, grad=name != "encoder")  # the images need no gradient
+            times.append(time.perf_counter() - t0)
+        result[name] = float(np.median(times[1:]))
+    model.zero_grad(set_to_none=True)
+    return result
 
 
 def main():
@@ -1009,6 +1091,13 @@ def main():
         print(f"CPU time per step (all threads): median {r['cpu_s']:.3f} s")
         print(f"peak RSS: {r['peak_rss_gb']:.3f} GiB   parameters: {r['parameters']:,}")
         print(f"inference: one {args.steps}-step episode with the history cache: {r['episode_inference_s']:.3f} s")
+        flops = r["step_gflop"] / r["step_s"]
+        print(f"FLOPs of a step (torch.utils.flop_counter): {r['step_gflop']:.2f} GFLOP -> {flops:.1f} GFLOP/s achieved, "
+              f"{flops / r['matmul_gflops']:.0%} of this machine's {r['matmul_gflops']:.0f} GFLOP/s float32 matmul")
+        parts = r["parts_s"]
+        rest = max(0.0, r["step_s"] - sum(parts.values()))
+        print("share of the step (forward + backward of each part, run alone): " + ", ".join(
+            f"{k} {v:.3f} s ({v / r['step_s']:.0%})" for k, v in {**parts, "rest": rest}.items()))
     else:
         print(cfg)
         for k, v in count_parameters(Hiveformer(cfg)).items():

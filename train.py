@@ -158,7 +158,7 @@ class TrainConfig:
     # --- model ---
     model: str = "hiveformer"  # ModelConfig preset of model.py: hiveformer, R1..R8, no_history, ...
     model_args: str = ""  # ModelConfig overrides, e.g. "dim=32,dropout=0,cameras=wrist" (tuples as a+b)
-    text_encoder: str = "auto"  # clip | minilm | onehot | auto (the model preset's, else CLIP if available, else MiniLM)
+    text_encoder: str = "clip"  # clip (paper; fails if it cannot be loaded) | minilm | onehot | auto (the model preset's, else CLIP if available, else MiniLM)
     # --- optimisation ---
     iterations: int = 100_000  # optimiser steps (paper: 100k)
     batch_size: int = 32  # episodes per step, summed over DDP ranks (paper: 32 demonstrations)
@@ -213,13 +213,13 @@ PRESETS: dict[str, dict] = {
     # reached 72 %, 5 x 100 x 3000 88 % / 77 % (seeds 0 / 1): README, "Measured figures".
     # A seen / unseen evaluation every 500 iterations is the learning curve in metrics.jsonl.
     "quick": dict(
-        image_size=64, n_variations=5, demos_per_variation=200,
+        text_encoder="minilm", image_size=64, n_variations=5, demos_per_variation=200,
         iterations=5000, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
         schedule="cosine", checkpoint_every=500, eval_every=500, eval_every_episodes=20, eval_episodes=100,
     ),
     # Seconds long: tests and notebooks.
     "tiny": dict(
-        image_size=32, cameras="left_shoulder,right_shoulder", n_variations=2, demos_per_variation=2,
+        text_encoder="minilm", image_size=32, cameras="left_shoulder,right_shoulder", n_variations=2, demos_per_variation=2,
         model_args="dim=16,heads=2", iterations=4, batch_size=2, lr=1e-3, log_every=1,
         checkpoint_every=2, eval_episodes=2, demo_workers=1,
     ),
@@ -727,11 +727,13 @@ def encoder_from_config(config: dict):
 
 
 def make_text_encoder(name: str, model_preset: str, variations: dict[str, list[int]]):
-    """The frozen text encoder of a new run. name 'auto' defers to the model preset's encoder
-    (e.g. --model onehot), then to model.TextEncoder's auto (CLIP if available, else MiniLM).
+    """The frozen text encoder of a new run: the model preset's when it names one (the Table 7
+    rows --model onehot / minilm / clip), else `name`; 'auto' is model.TextEncoder's (CLIP if
+    available, else MiniLM). 'clip' raises model.EncoderUnavailable when CLIP cannot be loaded.
     onehot: one class per training (task, variation), its instructions mapped to it; others -> 0s."""
-    if name == "auto":
-        name = hive.ModelConfig.preset(model_preset).text_encoder
+    preset_encoder = hive.ModelConfig.preset(model_preset).text_encoder
+    if preset_encoder != "auto":
+        name = preset_encoder
     if name != "onehot":
         return hive.TextEncoder(name)
     vocab, n = {}, 0
@@ -821,6 +823,10 @@ def train(cfg: TrainConfig) -> Path:
         run_dir = Path(cfg.resume)
     else:
         run_dir = Path(cfg.out) if cfg.out else Path("runs") / dist.broadcast(run_name(cfg, tasks))
+    encoder = None
+    if not base:  # before generating demos: a text encoder that cannot be loaded fails in seconds
+        encoder = make_text_encoder(cfg.text_encoder, cfg.model, training_variations(cfg, tasks) if not cfg.data
+                                    else prepare_data(cfg, tasks, dist)[1])
     root, variations = prepare_data(cfg, tasks, dist)
     max_steps = max(sim.TASKS[t].max_steps if t in sim.TASKS else 0 for t in model_tasks)
     if base:
@@ -844,7 +850,6 @@ def train(cfg: TrainConfig) -> Path:
             raise ValueError(f"{cfg.resume or cfg.init_from} was trained on cameras {config['model']['batch_cameras']} "
                              f"at {config['model']['image_size']} px; the data under {root} has {list(cameras)} at {H} px")
     else:
-        encoder = make_text_encoder(cfg.text_encoder, cfg.model, variations)
         config = {"model": model_config_for(cfg, tasks, encoder, cameras, H).to_dict(),
                   "text_encoder": encoder.state(), "tasks": tasks}
     bank = InstructionBank(encoder, device)
@@ -894,18 +899,27 @@ def train(cfg: TrainConfig) -> Path:
     net.train()
     while it < end:
         t0 = time.perf_counter()
-        batch = training_batch(next(loader), bank, cfg, device, augment=cfg.augment)
+        raw = next(loader)
+        t1 = time.perf_counter()
+        batch = training_batch(raw, bank, cfg, device, augment=cfg.augment)
+        t2 = time.perf_counter()
         for group in optimizer.param_groups:
             group["lr"] = lr_at(it, cfg)
         out = ddp(batch)
         loss, parts = hive.compute_loss(out, batch, net.cfg)  # Eq. (8)
+        t3 = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        t4 = time.perf_counter()
         grad_norm = torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip if cfg.grad_clip > 0 else math.inf)
         optimizer.step()
         it += 1
-        t_train += time.perf_counter() - t0
-        window.append({"loss": loss.item(), **{k: float(v) for k, v in parts.items()}, "grad_norm": float(grad_norm)})
+        t5 = time.perf_counter()
+        t_train += t5 - t0
+        # wall seconds of each phase: data loading, preprocessing + augmentation, forward + loss, backward, optimiser
+        phases = {"s_data": t1 - t0, "s_augment": t2 - t1, "s_forward": t3 - t2, "s_backward": t4 - t3, "s_optim": t5 - t4}
+        window.append({"loss": loss.item(), **{k: float(v) for k, v in parts.items()}, "grad_norm": float(grad_norm),
+                       **phases})
         bar.update(1)
         if it % cfg.log_every == 0 or it == end:
             record = {"iteration": it, "lr": lr_at(it - 1, cfg),
@@ -986,6 +1000,8 @@ def main(argv: list[str] | None = None) -> Path:
     cfg = parse_args(argv)
     try:
         return train(cfg)
+    except hive.EncoderUnavailable as e:  # e.g. the paper preset's CLIP on a machine without it: one clear line
+        raise SystemExit(f"train.py: error: {e}") from None
     finally:
         if torch_dist.is_initialized():
             torch_dist.destroy_process_group()

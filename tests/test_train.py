@@ -47,7 +47,7 @@ def test_cli_end_to_end_tiny_preset_trains_saves_evaluates(tmp_path, data_root, 
     config = json.loads((run / "config.json").read_text())
     assert config["preset"] == "tiny" and config["trained_tasks"] == ["push_buttons"]
     assert config["variations"] == {"push_buttons": [0, 1]}
-    assert config["text_encoder"]["name"] in ("clip", "minilm")  # what "auto" resolved to
+    assert config["text_encoder"]["name"] == "minilm"  # the tiny preset pins its encoder
     assert json.loads((run / "checkpoint.json").read_text())["iteration"] == 4
     lines = [json.loads(s) for s in (run / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in lines] == [1, 2, 3, 4]
@@ -69,6 +69,31 @@ def test_cli_end_to_end_tiny_preset_trains_saves_evaluates(tmp_path, data_root, 
     (gif,) = res["videos"]
     with Image.open(gif) as im:
         assert im.n_frames >= 2  # one frame per macro-step + the final observation
+
+
+def test_quick_preset_pins_minilm_paper_preset_keeps_clip():
+    """The quick recipe was measured with MiniLM: a machine that could download CLIP must not
+    silently run another recipe. The paper presets use the paper's CLIP."""
+    assert train.parse_args(["--task", "push_buttons"]).text_encoder == "minilm"  # the CLI default preset: quick
+    assert train.parse_args(["--preset", "quick", "--text-encoder", "clip"]).text_encoder == "clip"
+    for preset in ("paper", "paper_code"):
+        assert train.parse_args(["--preset", preset]).text_encoder == "clip"
+    # a model preset that is a Table 7 encoder row chooses its encoder
+    enc = train.make_text_encoder("clip", "onehot", {"push_buttons": [0, 1]})
+    assert enc.name == "onehot" and enc.dim == 2
+
+
+def test_paper_preset_without_clip_fails_with_a_clear_message_not_a_fallback(tmp_path, monkeypatch):
+    """No CLIP weights and no hub here (conftest sets HF_HUB_OFFLINE): the paper preset stops at
+    once with one line naming the encoder and the way out, instead of training with MiniLM."""
+    monkeypatch.setattr(hive, "CLIP_NAME", "no-such-org/clip-not-cached")  # as on a machine with no CLIP copy
+    argv = ["--preset", "paper", "--task", "push_buttons", "--variations", "0", "--demos-per-variation", "1",
+            "--image-size", "32", "--iterations", "1", "--data-root", str(tmp_path / "data"), "--out", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as e:
+        train.main(argv)
+    message = str(e.value)
+    assert message.startswith("train.py: error:") and "CLIP" in message and "--text-encoder minilm" in message
+    assert not (tmp_path / "run").exists() and not (tmp_path / "data").exists()  # it stopped before generating demos
 
 
 def test_cli_help_lists_every_field_with_its_comment(capsys):

@@ -413,13 +413,18 @@ def checkpoint_iteration(folder: Path) -> int:
 
 def evaluate_run(run_dir: str | Path, episodes: int = 100, seed: int = 0, device: str = "auto",
                  save_videos: int = 0) -> dict:
-    """train.py's final evaluation: every split of the run, written to <run>/results.json."""
+    """train.py's final evaluation: every split of the run with its synthetic instructions, and the
+    unseen variations once more with corrupted ones (split "unseen_corrupted", Table 7), written
+    to <run>/results.json."""
     run_dir = Path(run_dir)
     policy = load_policy(run_dir, device)
     envs = EnvPool(policy.config)
     try:
         splits = {s: evaluate_policy(policy, policy.config, s, episodes, [seed], save_videos=save_videos,
                                      video_dir=run_dir / "videos", envs=envs) for s in splits_for(policy.config)}
+        if "unseen" in splits:
+            splits["unseen_corrupted"] = evaluate_policy(policy, policy.config, "unseen", episodes, [seed], "corrupted",
+                                                         envs=envs, progress=True)
     finally:
         envs.close()
     results = package(run_dir, policy.config, splits, "synthetic", [seed], episodes)

@@ -98,6 +98,7 @@ class ModelConfig:
     # feature encoding, Eq. (1)-(3)
     dim: int = 64  # d: token width of the transformer
     cnn_dim: int = 16  # d_v: channels of the UNet encoder / decoder
+    unet_depth: int = 4  # stride-2 stages of the UNet: one patch token per 2^depth x 2^depth pixels (authors' code: 4)
     tokens: str = "patch"  # 'patch' tokens g_{t,h,w} (R7-R8) or 'channel' tokens g_{t,c} (R2-R6)
     use_pcd: bool = True  # concatenate MeanPool(P_t) to the CNN features, Eq. (2) (Table 1 "point clouds")
     use_gripper_map: bool = True  # feed A_t to the CNN, Eq. (2) (Table 1 "gripper position")
@@ -132,8 +133,11 @@ class ModelConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected one of {allowed}")
-        if self.image_size % PATCH or self.image_size < PATCH:
-            raise ValueError(f"ModelConfig.image_size={self.image_size}: must be a positive multiple of {PATCH}")
+        if not 1 <= self.unet_depth <= 6:
+            raise ValueError(f"ModelConfig.unet_depth={self.unet_depth}: expected 1..6")
+        if self.image_size % self.patch or self.image_size < self.patch:
+            raise ValueError(f"ModelConfig.image_size={self.image_size}: must be a positive multiple of the patch "
+                             f"size {self.patch} (2^unet_depth)")
         missing = [c for c in self.cameras if c not in self.batch_cameras]
         if missing or not self.cameras:
             raise ValueError(f"ModelConfig.cameras={self.cameras}: not among batch_cameras={self.batch_cameras}")
@@ -191,8 +195,12 @@ class ModelConfig:
         return cls(**d)
 
     @property
-    def grid(self) -> int:  # H^v = W^v = H / 16
-        return self.image_size // PATCH
+    def patch(self) -> int:  # pixels per token side: 2^unet_depth (16 in the paper's network)
+        return 2 ** self.unet_depth
+
+    @property
+    def grid(self) -> int:  # H^v = W^v = H / patch (H / 16 in the paper's network)
+        return self.image_size // self.patch
 
     @property
     def feat_dim(self) -> int:  # channels of F_t^k, Eq. (2): d_v (+3 pooled xyz)
@@ -421,13 +429,14 @@ def conv_block(c_in: int, c_out: int, k: int = 3, stride: int = 1, norm: bool = 
 
 
 class UNetEncoder(nn.Module):
-    """CNN of Eq. (2), appendix A: [I; A] (n,3+1,H,W) -> F^ (n,d_v,H/16,W/16) and 4 skip maps."""
+    """CNN of Eq. (2), appendix A: [I; A] (n,3+1,H,W) -> F^ (n,d_v,H/16,W/16) and 4 skip maps
+    (depth 4; with unet_depth D: H/2^D and D skip maps)."""
 
-    def __init__(self, c_in: int, dim: int):
+    def __init__(self, c_in: int, dim: int, depth: int = 4):
         super().__init__()
         # authors' code: 3x3 then 1x1 (the paper says two 3x3); no norm on these two
         self.stem = nn.Sequential(conv_block(c_in, dim // 2, 3, norm=False), conv_block(dim // 2, dim, 1, norm=False))
-        self.down = nn.ModuleList(conv_block(dim, dim, 3, stride=2) for _ in range(4))
+        self.down = nn.ModuleList(conv_block(dim, dim, 3, stride=2) for _ in range(depth))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         x = self.stem(x)  # (n, d_v, H, W)
@@ -441,9 +450,9 @@ class UNetEncoder(nn.Module):
 class UNetDecoder(nn.Module):
     """Position decoder of appendix A: H_t (n, d+d_v, H/16, W/16) -> heatmap logits (n, 1, H, W)."""
 
-    def __init__(self, c_in: int, dim: int):
+    def __init__(self, c_in: int, dim: int, depth: int = 4):
         super().__init__()
-        self.blocks = nn.ModuleList([conv_block(c_in, dim)] + [conv_block(2 * dim, dim) for _ in range(3)])
+        self.blocks = nn.ModuleList([conv_block(c_in, dim)] + [conv_block(2 * dim, dim) for _ in range(depth - 1)])
         self.head_up, self.head_skip = nn.Conv2d(dim, 1, 1), nn.Conv2d(dim, 1, 1, bias=False)
 
     def forward(self, x: torch.Tensor, skips: list[torch.Tensor]) -> torch.Tensor:
@@ -590,7 +599,7 @@ class Hiveformer(nn.Module):
         # Eq. (1): x^_l = LN(W_x x~_l) + E_T^x
         self.instr_proj, self.instr_norm = nn.Linear(cfg.text_dim, d), nn.LayerNorm(d)
         # Eq. (2): F = [CNN([I; A]); MeanPool(P)]
-        self.encoder = UNetEncoder(3 + cfg.use_gripper_map, cfg.cnn_dim)
+        self.encoder = UNetEncoder(3 + cfg.use_gripper_map, cfg.cnn_dim, cfg.unet_depth)
         # Eq. (3): g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} + E_T^v
         f_in = cfg.feat_dim if cfg.tokens == "patch" else cfg.grid ** 2  # a patch's channels, or a channel's pixels
         self.visual_proj, self.visual_norm = nn.Linear(f_in, d), nn.LayerNorm(d)
@@ -605,7 +614,7 @@ class Hiveformer(nn.Module):
         if cfg.tokens == "channel":
             self.unproject = nn.Linear(d, cfg.grid ** 2)  # each channel token back to an H^v x W^v map
         c_h = (d if cfg.tokens == "patch" else cfg.feat_dim) + cfg.cnn_dim
-        self.decoder = UNetDecoder(c_h, cfg.cnn_dim)  # Eq. (7) attention map B_t^k
+        self.decoder = UNetDecoder(c_h, cfg.cnn_dim, cfg.unet_depth)  # Eq. (7) attention map B_t^k
         c_rot = c_h * (K if cfg.fusion == "early" else 1)
         self.rot_head = nn.Sequential(  # appendix A: two stride-2 convs, average pool, MLP -> 5
             conv_block(c_rot, 64, 3, 2), conv_block(64, 64, 3, 2), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
@@ -643,7 +652,7 @@ class Hiveformer(nn.Module):
         fhat, skips = self.encoder(x)  # CNN([I; A]): (n*K, d_v, H/16, W/16)
         f = fhat
         if cfg.use_pcd:
-            pooled = F.avg_pool2d(pcd.flatten(0, 1), PATCH)  # MeanPool(P): (n*K, 3, H/16, W/16)
+            pooled = F.avg_pool2d(pcd.flatten(0, 1), cfg.patch)  # MeanPool(P): (n*K, 3, H/16, W/16)
             f = torch.cat([fhat, pooled.to(memory_format=torch.channels_last)], 1)  # Eq. (2): F (n*K, d_v+3, H/16, W/16)
         if cfg.tokens == "patch":
             f = f.permute(0, 2, 3, 1).reshape(n, K * cfg.grid ** 2, cfg.feat_dim)  # (n, K*H^v*W^v, d_v+3)
@@ -1009,44 +1018,47 @@ def matmul_gflops(n: int = 1024, repeats: int = 10) -> float:
 
 
 def profile_parts(model: "Hiveformer", batch: dict[str, torch.Tensor], repeats: int = 3) -> dict[str, float]:
-    """Median forward + backward seconds of each part of a training step, each part run alone on the
-    inputs it receives in the full step (captured by forward hooks), its backward from a random
-    output gradient. Parts: the UNet encoder (Eq. 2), the transformer (Eq. 4-6), the position
-    decoder and the rotation head (Eq. 7); "rest" = the full step minus their sum (embeddings,
-    masking, softmax, loss, gathers, AdamW)."""
+    """Median forward + backward seconds of each part of a training step, each part replayed alone on
+    the inputs it received in a real step and backpropagating the output gradients it received there
+    (same values and memory layout: channels-last convolutions are fast or slow by the gradient's
+    layout). Parts: the UNet encoder (Eq. 2), the transformer (Eq. 4-6), the position decoder and the
+    rotation head (Eq. 7). The replays copy their inputs, so their sum can exceed the full step.""" 
     parts = {"encoder": model.encoder, "transformer": model.layers, "decoder": model.decoder, "rot_head": model.rot_head}
-    captured: dict[str, list] = {}
+    calls: dict[str, list] = {name: [] for name in parts}  # per part: [module, args, kwargs, output grads]
     hooks = []
+
+    def flat(out):
+        return [t for o in (out if isinstance(out, (tuple, list)) else (out,))
+                for t in (o if isinstance(o, list) else [o])]
+
     for name, mod in parts.items():
-        subs = list(mod) if isinstance(mod, nn.ModuleList) else [mod]
-        for i, sub in enumerate(subs):
-            def hook(m, args, kwargs, key=f"{name}.{i}"):
-                captured[key] = (m, [a.detach() if torch.is_tensor(a) else a for a in args],
-                                 {k: v.detach() if torch.is_tensor(v) else v for k, v in kwargs.items()})
-            hooks.append(sub.register_forward_pre_hook(hook, with_kwargs=True))
+        for sub in (list(mod) if isinstance(mod, nn.ModuleList) else [mod]):
+            def post(m, args, kwargs, out, name=name):
+                record = [m, args, kwargs, [None] * len(flat(out))]
+                for i, t in enumerate(flat(out)):
+                    if t.requires_grad:
+                        t.register_hook(lambda g, i=i: record[3].__setitem__(i, g))
+                calls[name].append(record)
+            hooks.append(sub.register_forward_hook(post, with_kwargs=True))
     compute_loss(model(batch), batch, model.cfg)[0].backward()
     for h in hooks:
         h.remove()
-    model.zero_grad(set_to_none=True)
 
     def leaf(a, grad: bool):  # a fresh leaf (needing a gradient, as inside the step) of a captured input
         if isinstance(a, list):
             return [leaf(x, grad) for x in a]
-        return a.clone().requires_grad_(grad) if torch.is_tensor(a) and a.is_floating_point() else a
-
-    def run(m, args, kwargs, grad: bool):
-        out = m(*[leaf(a, grad) for a in args], **kwargs)
-        outs = [o for o in (out if isinstance(out, tuple) else (out,)) for o in (o if isinstance(o, list) else [o])]
-        torch.autograd.backward(outs, [torch.randn_like(o) for o in outs])
+        return a.detach().clone().requires_grad_(grad) if torch.is_tensor(a) and a.is_floating_point() else a
 
     result = {}
-    for name in parts:
-        calls = [v for k, v in captured.items() if k.split(".")[0] == name]
+    for name, records in calls.items():
+        grad_in = name != "encoder"  # the encoder's input images need no gradient
         times = []
         for _ in range(repeats + 1):
             t0 = time.perf_counter()
-            for m, args, kwargs in calls:
-                run(m, args, kwargs, grad=name != "encoder")  # the images need no gradient
+            for m, args, kwargs, grads in records:
+                outs = flat(m(*[leaf(a, grad_in) for a in args], **{k: leaf(v, grad_in) for k, v in kwargs.items()}))
+                pairs = [(o, g) for o, g in zip(outs, grads) if g is not None]
+                torch.autograd.backward([o for o, _ in pairs], [g for _, g in pairs])
             times.append(time.perf_counter() - t0)
         result[name] = float(np.median(times[1:]))
     model.zero_grad(set_to_none=True)
@@ -1094,10 +1106,9 @@ def main():
         flops = r["step_gflop"] / r["step_s"]
         print(f"FLOPs of a step (torch.utils.flop_counter): {r['step_gflop']:.2f} GFLOP -> {flops:.1f} GFLOP/s achieved, "
               f"{flops / r['matmul_gflops']:.0%} of this machine's {r['matmul_gflops']:.0f} GFLOP/s float32 matmul")
-        parts = r["parts_s"]
-        rest = max(0.0, r["step_s"] - sum(parts.values()))
-        print("share of the step (forward + backward of each part, run alone): " + ", ".join(
-            f"{k} {v:.3f} s ({v / r['step_s']:.0%})" for k, v in {**parts, "rest": rest}.items()))
+        parts, total = r["parts_s"], sum(r["parts_s"].values())
+        print(f"forward + backward of each part, replayed alone (sum {total:.3f} s vs the step's {r['step_s']:.3f} s): "
+              + ", ".join(f"{k} {v:.3f} s ({v / total:.0%})" for k, v in parts.items()))
     else:
         print(cfg)
         for k, v in count_parameters(Hiveformer(cfg)).items():

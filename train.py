@@ -58,7 +58,9 @@ import math
 import random
 import re
 import resource
+import shlex
 import subprocess
+import sys
 import time
 import typing
 from dataclasses import dataclass
@@ -191,6 +193,7 @@ class TrainConfig:
     eval_every_episodes: int = 20  # episodes per split for those periodic evaluations
     eval_episodes: int = 100  # final evaluation episodes per task and split (0 = no final evaluation)
     eval_videos: int = 0  # GIFs of the first N final-evaluation rollouts per task and split (runs/X/videos/)
+    export: str = ""  # at the end, copy weights, config, results.json and the command (no optimiser state) here
 
     @classmethod
     def preset_config(cls, name: str, **overrides) -> "TrainConfig":
@@ -229,7 +232,7 @@ PRESETS: dict[str, dict] = {
 # --iterations also stretches a linear / cosine learning-rate schedule from that point on.
 RESUMABLE_OVERRIDES = {
     "iterations", "stop_after", "checkpoint_every", "keep_every", "log_every", "eval_every",
-    "eval_every_episodes", "eval_episodes", "eval_videos", "device", "num_workers", "cache_gb", "resume",
+    "eval_every_episodes", "eval_episodes", "eval_videos", "device", "num_workers", "cache_gb", "resume", "export",
 }
 
 
@@ -805,8 +808,9 @@ def log_line(path: Path, record: dict) -> None:
         fh.write(json.dumps(record) + "\n")
 
 
-def train(cfg: TrainConfig) -> Path:
-    """Train (or resume) one run; returns its folder. Rank 0 evaluates the final checkpoint."""
+def train(cfg: TrainConfig, command: str = "") -> Path:
+    """Train (or resume) one run; returns its folder. Rank 0 evaluates the final checkpoint (and
+    exports it to cfg.export; `command` is the command line recorded there)."""
     dist, device = setup_distributed(cfg.device)
     seed_everything(cfg.seed + dist.rank)
     resumed = load_checkpoint(Path(cfg.resume), with_train_state=True) if cfg.resume else None
@@ -947,7 +951,31 @@ def train(cfg: TrainConfig) -> Path:
                                         save_videos=cfg.eval_videos)
         print(evaluate.markdown_table(results))
         print(f"results written to {run_dir / 'results.json'}")
+    if dist.main and cfg.export and it >= cfg.iterations:
+        export_checkpoint(run_dir, Path(cfg.export), command)
+        print(f"checkpoint exported to {cfg.export}")
     return run_dir
+
+
+def export_checkpoint(run_dir: Path, dest: Path, command: str = "") -> None:
+    """A self-contained, loadable checkpoint folder from a run: the newest weights, config.json,
+    checkpoint.json (without the optimiser state), results.json and COMMAND (how it was made).
+    Every file is written atomically; `evaluate.load_policy(dest)` loads it."""
+    run_dir, dest = Path(run_dir), Path(dest)
+    config, _, _ = load_checkpoint(run_dir)  # verifies the weights' size and sha256
+    pointer = read_json(run_dir / "checkpoint.json", "checkpoint pointer")
+    dest.mkdir(parents=True, exist_ok=True)
+    weights = verify_file(run_dir, pointer["weights"])
+    atomic_write(dest / weights.name, lambda p: Path(p).write_bytes(weights.read_bytes()))
+    for old in dest.glob("weights_*.safetensors"):
+        if old.name != weights.name:
+            old.unlink()
+    write_json(dest / "config.json", config)
+    if (run_dir / "results.json").exists():
+        write_json(dest / "results.json", read_json(run_dir / "results.json", "results"))
+    text = (command or "(made by train.export_checkpoint)") + f"\n# code version {config.get('code_version')}\n"
+    atomic_write(dest / "COMMAND", lambda p: Path(p).write_text(text))
+    write_json(dest / "checkpoint.json", {"iteration": pointer["iteration"], "weights": pointer["weights"]})
 
 
 def checkpoint(run_dir: Path, net, optimizer, it: int, config: dict, cfg: TrainConfig, dist: Dist) -> None:
@@ -998,8 +1026,9 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> Path:
     cfg = parse_args(argv)
+    command = shlex.join(["python", "train.py", *(sys.argv[1:] if argv is None else argv)])
     try:
-        return train(cfg)
+        return train(cfg, command)
     except hive.EncoderUnavailable as e:  # e.g. the paper preset's CLIP on a machine without it: one clear line
         raise SystemExit(f"train.py: error: {e}") from None
     finally:

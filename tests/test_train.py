@@ -43,7 +43,9 @@ def run_a(tmp_path_factory, data_root) -> Path:
 # --- the command line ----------------------------------------------------------------------
 
 def test_cli_end_to_end_tiny_preset_trains_saves_evaluates(tmp_path, data_root, capsys):
-    run = train.main([*TINY, "--data-root", str(data_root), "--out", str(tmp_path / "run"), "--eval-episodes", "2"])
+    argv = [*TINY, "--data-root", str(data_root), "--out", str(tmp_path / "run"), "--eval-episodes", "2",
+            "--export", str(tmp_path / "exported")]
+    run = train.main(argv)
     config = json.loads((run / "config.json").read_text())
     assert config["preset"] == "tiny" and config["trained_tasks"] == ["push_buttons"]
     assert config["variations"] == {"push_buttons": [0, 1]}
@@ -53,11 +55,22 @@ def test_cli_end_to_end_tiny_preset_trains_saves_evaluates(tmp_path, data_root, 
     assert [r["iteration"] for r in lines] == [1, 2, 3, 4]
     assert all(np.isfinite(r["loss"]) and r["it_per_s"] > 0 and r["peak_rss_mb"] > 0 for r in lines)
     results = json.loads((run / "results.json").read_text())
-    assert set(results["splits"]) == {"seen", "unseen"}
+    assert set(results["splits"]) == {"seen", "unseen", "unseen_corrupted"}
     for split in results["splits"].values():
         st = split["tasks"]["push_buttons"]
         assert st["n_episodes"] == 2 and sum(st["failures"].values()) == 2 - st["successes"]
     assert "| seen | push_buttons | 2 |" in capsys.readouterr().out
+
+    # --export: a folder with weights, config, results and the command, loadable without the run
+    exported = tmp_path / "exported"
+    assert sorted(p.name for p in exported.iterdir()) == sorted(
+        ["COMMAND", "checkpoint.json", "config.json", "results.json", "weights_00000004.safetensors"])
+    assert "train_state" not in json.loads((exported / "checkpoint.json").read_text())
+    assert (exported / "COMMAND").read_text().startswith("python train.py --preset tiny")
+    assert json.loads((exported / "results.json").read_text()) == results
+    reloaded = evaluate.load_policy(exported, "cpu")
+    for k, v in weights(run).items():
+        assert torch.equal(reloaded.model.state_dict()[k], v)
 
     # evaluate.py's CLI on the same checkpoint: unseen variations, corrupted instructions, a GIF
     res_path = tmp_path / "eval" / "results.json"

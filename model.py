@@ -106,6 +106,7 @@ class ModelConfig:
     instruction_format: str = "seq"  # 'seq' all word tokens, or 'avg' one averaged token (Table 7)
     type_embed_instr: bool = True  # add E_T^x in Eq. (1) (Table 7)
     type_embed_visual: bool = True  # add E_T^v in Eq. (3) (Table 7)
+    instr_position_embed: bool = False  # add a learned embedding of each word's position to x^_l (authors' code; not in the paper)
     # multimodal transformer, Eq. (4)-(6)
     attention: str = "cross"  # 'cross' CA + SA over views (R8), 'self' one SA over all (R2-R7), 'none' (R1)
     history: bool = True  # attend to the tokens of past steps (Tables 1 and 3)
@@ -117,6 +118,7 @@ class ModelConfig:
     # action prediction, Eq. (7)
     fusion: str = "early"  # rotation head: 'early' = K views concatenated; 'late' = per view, averaged (R1)
     heatmap_temperature: float = 0.1  # B = softmax(logits / temperature) over all K*H*W points
+    grounding_logits: bool = False  # add <W_s s_hw, W_u mean(G^_t)> to each pixel's logit, s = full-res CNN features (not in the paper)
     # training, Sec. 4.4 and Eq. (8)
     mask_obs_prob: float = 0.1  # probability to zero each patch token of the current observation
     loss_position: float = 3.0  # weight of the position MSE
@@ -124,6 +126,8 @@ class ModelConfig:
     loss_gripper: float = 1.0  # weight of the gripper term
     loss_task: float = 1.0  # weight of the task-id cross-entropy
     gripper_loss: str = "mse"  # 'mse' on the sigmoid (authors' code) or 'bce'
+    loss_heatmap: float = 0.0  # weight of a cross-entropy between B_t and a Gaussian around the target in 3D (not in the paper: 0)
+    heatmap_sigma: float = 0.02  # std (m) of that Gaussian over the points P_t
 
     def __post_init__(self):
         self.cameras, self.batch_cameras = tuple(self.cameras), tuple(self.batch_cameras)
@@ -598,6 +602,8 @@ class Hiveformer(nn.Module):
         self.cam_index = [cfg.batch_cameras.index(c) for c in cfg.cameras]
         # Eq. (1): x^_l = LN(W_x x~_l) + E_T^x
         self.instr_proj, self.instr_norm = nn.Linear(cfg.text_dim, d), nn.LayerNorm(d)
+        if cfg.instr_position_embed:
+            self.instr_pos = nn.Embedding(max(CLIP_PAD_TO, 77), d)  # E_P^l (CLIP's context is 77 tokens)
         # Eq. (2): F = [CNN([I; A]); MeanPool(P)]
         self.encoder = UNetEncoder(3 + cfg.use_gripper_map, cfg.cnn_dim, cfg.unet_depth)
         # Eq. (3): g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} + E_T^v
@@ -615,6 +621,8 @@ class Hiveformer(nn.Module):
             self.unproject = nn.Linear(d, cfg.grid ** 2)  # each channel token back to an H^v x W^v map
         c_h = (d if cfg.tokens == "patch" else cfg.feat_dim) + cfg.cnn_dim
         self.decoder = UNetDecoder(c_h, cfg.cnn_dim, cfg.unet_depth)  # Eq. (7) attention map B_t^k
+        if cfg.grounding_logits:  # a bilinear pixel-instruction term: pixel features x the step's pooled tokens
+            self.ground_pix, self.ground_tok = nn.Conv2d(cfg.cnn_dim, cfg.cnn_dim, 1, bias=False), nn.Linear(d, cfg.cnn_dim)
         c_rot = c_h * (K if cfg.fusion == "early" else 1)
         self.rot_head = nn.Sequential(  # appendix A: two stride-2 convs, average pool, MLP -> 5
             conv_block(c_rot, 64, 3, 2), conv_block(64, 64, 3, 2), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
@@ -638,6 +646,10 @@ class Hiveformer(nn.Module):
         if self.cfg.instruction_format == "avg":  # Table 7: the instruction as one averaged token
             instr, instr_mask = mean[:, None], instr_mask[:, :1] | True  # (B,1,D_text), (B,1)
         x = self.instr_norm(self.instr_proj(instr))  # LN(W_x x~_l), (B,L,d)
+        if self.cfg.instr_position_embed:
+            if x.shape[1] > self.instr_pos.num_embeddings:
+                raise ValueError(f"instruction of {x.shape[1]} tokens > {self.instr_pos.num_embeddings} position embeddings")
+            x = x + self.instr_pos.weight[: x.shape[1]]  # + E_P^l, the word position (authors' code)
         if self.cfg.type_embed_instr:
             x = x + self.type_embed.weight[0]  # Eq. (1): + E_T^x
         return x, instr_mask, task_logits
@@ -681,8 +693,14 @@ class Hiveformer(nn.Module):
             gmap = self.unproject(ghat).view(n * K, cfg.feat_dim, g, g)  # (n*K, d_v+3, H^v, W^v)
         Ht = torch.cat([gmap.contiguous(memory_format=torch.channels_last), fhat], 1)  # H_t: (n*K, c_h, H^v, W^v)
         # position: attention map over all K*H*W points, then p^e = sum B*P
-        logits = self.decoder(Ht, skips).reshape(n, K * H * W)  # (n, K*H*W)
-        heat = torch.softmax(logits / cfg.heatmap_temperature, -1).view(n, K, H, W)  # B_t^k, sums to 1 over k,h,w
+        logits = self.decoder(Ht, skips)  # (n*K, 1, H, W)
+        if cfg.grounding_logits:  # + <W_s s_hw, W_u u_t> / sqrt(d_v), u_t = mean of the step's K*N output tokens
+            u = self.ground_tok(ghat.mean(1)).repeat_interleave(K, 0)  # (n*K, d_v)
+            s = self.ground_pix(skips[0])  # (n*K, d_v, H, W)
+            logits = logits + (s * u[:, :, None, None]).sum(1, keepdim=True) / cfg.cnn_dim ** 0.5
+        logits = logits.reshape(n, K * H * W)  # (n, K*H*W)
+        logp = torch.log_softmax(logits / cfg.heatmap_temperature, -1)  # log B_t over all K*H*W points
+        heat = logp.exp().view(n, K, H, W)  # B_t^k, sums to 1 over k,h,w
         p_e = expected_position(heat, pcd)  # Eq. (7): p^e = sum_{k,h,w} B_{k,h,w} P_{k,h,w}
         task_logits = None
         if task_probs is None:  # Table 2 "w/o instruction": Pr(m) from mean-pooled H_t
@@ -695,7 +713,7 @@ class Hiveformer(nn.Module):
             r = self.rot_head(Ht.reshape(n, K * Ht.shape[1], g, g))  # views concatenated: (n, 5)
         else:
             r = self.rot_head(Ht).view(n, K, 5).mean(1)  # late fusion: per view, averaged (n, 5)
-        return {"position": p_e + p_o, "position_expected": p_e, "position_offset": p_o,
+        return {"position": p_e + p_o, "position_expected": p_e, "position_offset": p_o, "heatmap_logp": logp,
                 "rotation": F.normalize(r[:, :4], dim=-1), "gripper": torch.sigmoid(r[:, 4]),
                 "gripper_logit": r[:, 4], "heatmap": heat, "task_logits_step": task_logits}
 
@@ -774,7 +792,10 @@ class Hiveformer(nn.Module):
         steps = steps_all.repeat(B)[valid] if not all_valid else steps_all.repeat(B)  # (n,)
         probs = None if task_logits is None else task_logits.softmax(-1).repeat_interleave(T, 0)[valid]
         out = self.predict(pick(ghat), fhat, skips, pick(pcd), steps, probs)
-        step_logits = out.pop("task_logits_step")
+        step_logits, logp = out.pop("task_logits_step"), out.pop("heatmap_logp")
+        if cfg.loss_heatmap > 0 and "action" in batch:  # the optional heatmap term of compute_loss, per real step
+            out["heatmap_ce"] = heatmap_cross_entropy(logp, pick(pcd), pick(batch["action"].to(pcd))[:, :3],
+                                                      cfg.heatmap_sigma)
         res = {k: _unpick(v, valid, B, T, all_valid, fill=(0.0, 0.0, 0.0, 1.0) if k == "rotation" else 0.0)
                for k, v in out.items()}
         if task_logits is None:  # w/o instruction: per-step logits; their mean over real steps for metrics
@@ -834,6 +855,7 @@ class Hiveformer(nn.Module):
         probs = None if cache.task_logits is None else cache.task_logits.softmax(-1)
         out = self.predict(x[:, 0], fhat, skips, pcd, step.expand(B), probs)
         step_logits = out.pop("task_logits_step")
+        out.pop("heatmap_logp")
         out["task_logits"] = cache.task_logits if step_logits is None else step_logits
         cache.t += 1
         return out
@@ -851,6 +873,16 @@ def _unpick(v: torch.Tensor, valid: torch.Tensor, B: int, T: int, all_valid: boo
             else v.new_full((B * T, *v.shape[1:]), fill)
         v = full.index_copy(0, valid, v)
     return v.view(B, T, *v.shape[1:])
+
+
+def heatmap_cross_entropy(logp: torch.Tensor, pcd: torch.Tensor, target: torch.Tensor, sigma: float) -> torch.Tensor:
+    """-sum_i q_i log B_i with q = softmax(-|P_i - p*|^2 / 2 sigma^2) over all K*H*W points: the points
+    nearest the target position get the mass. logp (n,K*H*W) log B; pcd (n,K,3,H,W); target (n,3) -> (n,).
+    Not in the paper (its loss is the MSE of Eq. 8 alone): a direct per-pixel signal that makes the
+    grounding of colour words in pixels learnable in a few thousand CPU iterations."""
+    d2 = ((pcd - target[:, None, :, None, None]) ** 2).sum(2).flatten(1)  # (n, K*H*W) squared distances
+    q = torch.softmax(-d2 / (2 * sigma ** 2), -1)  # (n, K*H*W) target distribution
+    return -(q * logp).sum(-1)  # (n,)
 
 
 def expected_position(heat: torch.Tensor, pcd: torch.Tensor) -> torch.Tensor:
@@ -884,6 +916,8 @@ def compute_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], c
     else:
         task = F.cross_entropy(out["task_logits"], task_id)  # CE(Pr(m), m*)
     per_step = cfg.loss_position * pos + cfg.loss_rotation * rot + cfg.loss_gripper * grip
+    if "heatmap_ce" in out:  # optional (loss_heatmap > 0), not in the paper
+        per_step = per_step + cfg.loss_heatmap * out["heatmap_ce"]
     loss = (per_step * m).sum() / n + cfg.loss_task * task  # Eq. (8)
     with torch.no_grad():
         mean = lambda x: float((x * m).sum() / n)
@@ -893,6 +927,8 @@ def compute_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], c
             "gripper_acc": mean(((out["gripper"] > 0.5) == (a[..., 7] > 0.5)).float()),
             "task_acc": float((out["task_logits"].argmax(-1) == task_id).float().mean()),
         }
+        if "heatmap_ce" in out:
+            metrics["heatmap_ce"] = mean(out["heatmap_ce"])
     return loss, metrics
 
 

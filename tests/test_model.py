@@ -302,7 +302,9 @@ def test_padding_invariance_instruction_tokens_and_steps(name):
 # ----------------------------------------------------------------------------- incremental inference
 @pytest.mark.parametrize("name,kw", [("hiveformer", {}), ("hiveformer", {"layers": 2}), ("R7", {"layers": 2}),
                                      ("R6", {}), ("R1", {}), ("no_history", {}), ("no_instruction", {}),
-                                     ("hiveformer", {"attend_current": False}), ("one_view", {})])
+                                     ("hiveformer", {"attend_current": False}), ("one_view", {}),
+                                     ("hiveformer", {"grounding_logits": True, "instr_position_embed": True}),
+                                     ("hiveformer", {"unet_depth": 3, "image_size": 64})])
 def test_incremental_step_equals_full_forward(name, kw):
     net, cfg = make(name, **kw)
     T = 4
@@ -522,3 +524,84 @@ def test_cli_summary_prints_parameter_count():
                        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "tokens='channel'" in r.stdout and "total" in r.stdout
+
+
+# ----------------------------------------------------------------------------- CPU-recipe options (off in the paper)
+def test_cpu_recipe_options_are_off_by_default_and_in_every_paper_row():
+    for name in PRESETS:
+        cfg = ModelConfig.preset(name)
+        assert (cfg.loss_heatmap, cfg.grounding_logits, cfg.instr_position_embed, cfg.unet_depth) == (0.0, False, False, 4)
+        assert not hasattr(Hiveformer(cfg), "ground_tok") and not hasattr(Hiveformer(cfg), "instr_pos")
+
+
+def test_unet_depth_sets_the_token_grid():
+    for depth, grid in ((4, 4), (3, 8), (2, 16)):
+        net, cfg = make(image_size=64, unet_depth=depth)
+        assert cfg.patch == 2 ** depth and cfg.tokens_per_view == grid ** 2
+        b = dummy_batch(cfg, 1, 2)
+        fhat, skips, f = net.encode_views(b["rgb"][:, 0], b["pcd"][:, 0], b["gripper_map"][:, 0])
+        assert fhat.shape[-2:] == (grid, grid) and len(skips) == depth and f.shape[1] == 3 * grid ** 2
+        assert net(b)["heatmap"].shape[-2:] == (64, 64)
+    with pytest.raises(ValueError, match="multiple of the patch size 32"):
+        ModelConfig(image_size=48, unet_depth=5)
+
+
+def test_heatmap_cross_entropy_against_a_direct_numpy_computation():
+    g = torch.Generator().manual_seed(0)
+    n, K, H, W, sigma = 2, 3, 4, 5, 0.05
+    logp = torch.log_softmax(torch.randn(n, K * H * W, generator=g), -1)
+    pcd = torch.rand(n, K, 3, H, W, generator=g) * 0.3
+    target = torch.rand(n, 3, generator=g) * 0.3
+    ce = M.heatmap_cross_entropy(logp, pcd, target, sigma)
+    for i in range(n):
+        pts = pcd[i].permute(0, 2, 3, 1).reshape(-1, 3).double().numpy()  # (K*H*W, 3), same k,h,w order
+        w = np.exp(-((pts - target[i].double().numpy()) ** 2).sum(1) / (2 * sigma ** 2))
+        q = w / w.sum()
+        assert abs(float(ce[i]) - float(-(q * logp[i].double().numpy()).sum())) < 1e-5
+
+
+def test_heatmap_loss_is_added_per_real_step_with_its_weight():
+    net, cfg = make(loss_heatmap=0.5)
+    b = dummy_batch(cfg, 2, 3)
+    b["step_mask"][1, 2] = False
+    net.train()
+    torch.manual_seed(0)
+    out = net(b)
+    loss, metrics = compute_loss(out, b, cfg)
+    plain = dict(out)
+    ce = plain.pop("heatmap_ce")
+    base, _ = compute_loss(plain, b, cfg)
+    m = b["step_mask"].float()
+    assert close(loss, base + 0.5 * (ce * m).sum() / m.sum())
+    assert abs(metrics["heatmap_ce"] - float((ce.detach() * m).sum() / m.sum())) < 1e-5
+
+
+def test_grounding_logits_are_a_bilinear_pixel_instruction_term():
+    """Zeroing W_u removes the term: the heatmap is then that of the same network without it; with
+    W_u the heatmap depends on the instruction through <W_s s_hw, W_u mean(G^_t)>."""
+    net, cfg = make(grounding_logits=True)
+    plain, _ = make()
+    plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("ground_")})
+    b = dummy_batch(cfg, 2, 2)
+    with torch.no_grad():
+        net.ground_tok.weight.zero_(), net.ground_tok.bias.zero_()
+        assert close(net(b)["heatmap"], plain(b)["heatmap"])
+        u = net.ground_tok.bias.normal_()  # W_u mean(G^_t) = this u for every step
+        manual_extra = torch.einsum("c,nchw->nhw", u, net.ground_pix(net.encode_views(
+            b["rgb"][:, 0], b["pcd"][:, 0], b["gripper_map"][:, 0])[1][0])) / cfg.cnn_dim ** 0.5
+        logits_plain = torch.log(plain(b)["heatmap"][:, 0].reshape(2, -1)) * cfg.heatmap_temperature
+        logits_net = torch.log(net(b)["heatmap"][:, 0].reshape(2, -1)) * cfg.heatmap_temperature
+        diff = (logits_net - logits_plain) - manual_extra.reshape(2, -1)  # equal up to a per-row constant (softmax)
+        assert torch.allclose(diff - diff.mean(1, keepdim=True), torch.zeros_like(diff), atol=1e-4)
+
+
+def test_instruction_position_embedding_makes_word_order_visible():
+    """Without it, Eq. (1) is a per-token map: swapping two word features swaps two rows of x^.
+    With it (the authors' code), the rows also carry their position."""
+    for flag in (False, True):
+        net, cfg = make(instr_position_embed=flag)
+        b = dummy_batch(cfg, 1, 1, n_tokens=4)
+        swapped = b["instr"][:, [1, 0, 2, 3]]
+        x, _, _ = net.embed_instruction(b["instr"], b["instr_mask"])
+        xs, _, _ = net.embed_instruction(swapped, b["instr_mask"])
+        assert close(xs[:, [1, 0, 2, 3]], x) != flag

@@ -1,0 +1,29 @@
+"""The trained policy committed in checkpoints/push_buttons still works with today's code.
+
+It was made by the main command (its COMMAND file); a change to sim.py, model.py, demos.py or
+evaluate.py that silently breaks trained policies (a camera moved, a preprocessing step changed,
+a weight renamed) fails here. Budget: a few seconds (10 episodes at 64 px).
+"""
+import json
+from pathlib import Path
+
+import evaluate
+
+CHECKPOINT = Path(__file__).resolve().parent.parent / "checkpoints" / "push_buttons"
+
+
+def test_committed_checkpoint_is_small_and_self_describing():
+    files = {p.name for p in CHECKPOINT.iterdir()}
+    assert {"COMMAND", "config.json", "checkpoint.json", "results.json"} <= files
+    (weights,) = CHECKPOINT.glob("weights_*.safetensors")
+    assert weights.stat().st_size <= 5 * 2**20
+    config = json.loads((CHECKPOINT / "config.json").read_text())
+    assert config["trained_tasks"] == ["push_buttons"] and len(config["variations"]["push_buttons"]) == 100
+    assert (CHECKPOINT / "COMMAND").read_text().startswith("python train.py")
+
+
+def test_committed_checkpoint_still_succeeds_on_at_least_8_of_10_seen_episodes():
+    policy = evaluate.load_policy(CHECKPOINT, "cpu")
+    res = evaluate.evaluate_policy(policy, policy.config, "seen", 10, seeds=[0], progress=False)
+    assert res["overall"]["n_episodes"] == 10
+    assert res["overall"]["successes"] >= 8, res["overall"]

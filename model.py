@@ -71,6 +71,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP: idle threads sleep (README)
+
 import numpy as np
 import torch
 import torch.nn as nn

@@ -69,6 +69,7 @@ from pathlib import Path
 from typing import Any, Callable, Protocol, runtime_checkable
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # sim.py renders headless
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep: a busy CPU no longer doubles CPU time (README)
 
 import numpy as np
 from PIL import Image

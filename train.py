@@ -47,6 +47,7 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # sim.py (through demos.py / evaluate.py) imports mujoco
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep: a busy CPU no longer doubles CPU time (README)
 
 import argparse
 import dataclasses
@@ -160,6 +161,7 @@ class TrainConfig:
     # --- model ---
     model: str = "hiveformer"  # ModelConfig preset of model.py: hiveformer, R1..R8, no_history, ...
     model_args: str = ""  # ModelConfig overrides, e.g. "dim=32,dropout=0,cameras=wrist" (tuples as a+b)
+    recipe_model_args: str = ""  # ModelConfig overrides of the preset's recipe (quick: its CPU options), applied before --model-args
     text_encoder: str = "clip"  # clip (paper; fails if it cannot be loaded) | minilm | onehot | auto (the model preset's, else CLIP if available, else MiniLM)
     # --- optimisation ---
     iterations: int = 100_000  # optimiser steps (paper: 100k)
@@ -210,14 +212,18 @@ PRESETS: dict[str, dict] = {
     "paper": dict(eval_episodes=500),  # the paper evaluates 500 episodes per task
     # The optimiser of the authors' released code (REFERENCE.md section 2).
     "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
-    # CPU recipe: <= 30 minutes on 2 cores for demos + training + evaluation of push_buttons.
-    # 5 evenly spaced training variations (ids 0, 25, 50, 74, 99) x 200 demos, 5000 iterations:
-    # 22-23 min and 95 % / 98 % seen success (seeds 0 / 1) measured here. 10 variations x 100 demos x 3000 iterations
-    # reached 72 %, 5 x 100 x 3000 88 % / 77 % (seeds 0 / 1): README, "Measured figures".
-    # A seen / unseen evaluation every 500 iterations is the learning curve in metrics.jsonl.
+    # CPU recipe: the paper's multi-variation setting (all 100 training variations of push_buttons,
+    # unseen = the 100 test variations) in well under 30 minutes on 2 cores: 64 px, 20 demos per
+    # variation, 1500 iterations of batch 8, AdamW 1e-3 with warm-up and cosine decay, MiniLM (the
+    # encoder it was measured with; CLIP cannot be downloaded everywhere). Three options of
+    # model.py that are not in the paper make the colour words groundable at this scale (without
+    # them the heatmap stays on all three buttons for 1500+ iterations): the heatmap cross-entropy,
+    # the bilinear pixel-instruction logits and the authors' word position embedding.
+    # Measured figures and the recipe search: README, "Measured figures".
     "quick": dict(
-        text_encoder="minilm", image_size=64, n_variations=5, demos_per_variation=200,
-        iterations=5000, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
+        text_encoder="minilm", image_size=64, n_variations=0, demos_per_variation=20,
+        recipe_model_args="loss_heatmap=0.02,grounding_logits=true,instr_position_embed=true",
+        iterations=1500, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
         schedule="cosine", checkpoint_every=500, eval_every=500, eval_every_episodes=20, eval_episodes=100,
     ),
     # Seconds long: tests and notebooks.
@@ -800,7 +806,8 @@ def model_config_for(cfg: TrainConfig, tasks: list[str], encoder, cameras: tuple
                        n_tasks=len(tasks), max_steps=max(sim.TASKS[t].max_steps for t in tasks))
     if preset.cameras == hive.ModelConfig().cameras:  # the preset does not choose its own views (one_view does)
         data_fields["cameras"] = cameras
-    return hive.ModelConfig.preset(cfg.model, **{**data_fields, **parse_overrides(cfg.model_args, hive.ModelConfig)})
+    overrides = {**parse_overrides(cfg.recipe_model_args, hive.ModelConfig), **parse_overrides(cfg.model_args, hive.ModelConfig)}
+    return hive.ModelConfig.preset(cfg.model, **{**data_fields, **overrides})
 
 
 def log_line(path: Path, record: dict) -> None:

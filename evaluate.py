@@ -469,6 +469,37 @@ def markdown_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def learning_curve(run_dir: str | Path) -> str:
+    """A run's learning curve from its metrics.jsonl as a markdown table: per periodic evaluation,
+    the success rate of each split with its Wilson interval, the training position error and loss
+    of the nearest logged iteration, and the wall clock since training started."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist (a run folder written by train.py?)")
+    records = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}:{n}: not a JSON line ({e})") from None
+    logs = [r for r in records if "loss" in r]
+    evals = [r for r in records if "eval" in r]
+    splits = sorted({s for r in evals for s in r["eval"]})
+    lines = ["| iteration | wall clock | position error (train) | loss | " + " | ".join(f"{s} % (95% CI, n)" for s in splits) + " |",
+             "| --- | --- | --- | --- |" + " --- |" * len(splits)]
+    for r in evals:
+        near = min(logs, key=lambda x: abs(x["iteration"] - r["iteration"])) if logs else {}
+        wall = r.get("wall_seconds", near.get("wall_seconds", near.get("train_seconds")))
+        cells = []
+        for s in splits:
+            e = r["eval"].get(s)
+            cells.append("-" if e is None else f"{pct(e['success_rate'])} ({pct(e['ci95'][0])}-{pct(e['ci95'][1])}, {e['n_episodes']})")
+        lines.append(f"| {r['iteration']} | {'-' if wall is None else f'{wall / 60:.1f} min'} | "
+                     f"{1000 * near.get('position_error_m', float('nan')):.1f} mm | {near.get('loss', float('nan')):.4f} | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 @dataclass
 class EvalConfig:
     checkpoint: str = ""  # run or snapshot folder written by train.py
@@ -483,6 +514,7 @@ class EvalConfig:
     save_videos: int = 0  # write GIFs of the first N rollouts of each task (beside --out, in videos/)
     device: str = "auto"  # auto | cpu | cuda | mps
     progress: bool = True  # show a progress bar
+    curve: str = ""  # instead: print the learning curve of this run folder (its metrics.jsonl) and exit
 
 
 def evaluate(cfg: EvalConfig) -> dict:
@@ -527,6 +559,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     train.add_dataclass_args(parser, EvalConfig)
     cfg = dataclasses.replace(EvalConfig(), **train.given_args(parser.parse_args(argv), EvalConfig))
+    if cfg.curve:
+        print(learning_curve(cfg.curve))
+        return {}
     results = evaluate(cfg)
     print(markdown_table(results))
     print(f"results written to {cfg.out}")

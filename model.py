@@ -42,6 +42,20 @@ Deviations from the paper:
   * Table 2 "w/o instruction": the task id for the offset is predicted per step from mean-pooled
     H_t; `task_logits` then averages the per-step logits over valid steps (for metrics only).
 
+Options that are not in the paper (all off in every preset of the paper's tables; train.py's
+`quick` CPU recipe turns the first three on, README "Measured figures" has the runs that chose them):
+  * loss_heatmap: a cross-entropy between B_t and a Gaussian (heatmap_sigma, 2 cm) around the target
+    position over the points P_t, added to Eq. (8) per step: a per-pixel signal besides the MSE of
+    the expected point.
+  * grounding_logits: each pixel's logit gets <W_s s_hw, W_u u_t> / sqrt(d_v), s = the full-resolution
+    CNN features of the pixel, u_t = the mean of the step's transformer outputs: a bilinear path
+    from the instruction to every pixel. Without it (and on 64 px, 20 demos x 100 variations), the
+    heatmap stays on all three buttons (position error ~55 mm) for 1500+ iterations; with it, the
+    colour words are grounded within 500-1000 iterations.
+  * instr_position_embed: a learned embedding of each word's position added in Eq. (1), as in the
+    authors' code (the paper does not mention it).
+  * unet_depth: tokens per 2^depth pixels (4 = the paper's 16-pixel patches).
+
 Deviations from the authors' code (REFERENCE.md Sec. 2):
   * Instruction padding and episode padding are masked (their code did not mask instruction
     padding), so outputs do not depend on how many padding tokens a batch has.

@@ -35,10 +35,15 @@ Design:
 Deviations from the paper:
 - Gradient-norm clipping (5.0, as the authors' later re-implementation) in every preset; the
   paper does not mention it.
-- The `quick` preset is a CPU recipe of ours (64 px images, 5 of the 100 training variations
-  with 200 demos each, batch 8, 5000 iterations, higher learning rate with warm-up and cosine
-  decay); the `paper` preset is the paper's settings, and `paper_code` the optimiser of the
-  authors' released code (AdamW 1e-3, wd 5e-4).
+- The `quick` preset is a CPU recipe of ours: the paper's multi-variation setting (all 100
+  training variations of push_buttons) at 64 px with 20 demos per variation, batch 8, 2000
+  iterations, AdamW 1e-3 with warm-up, constant, the MiniLM text encoder, and three model
+  options that are not in the paper (model.py's docstring: heatmap cross-entropy, bilinear
+  pixel-instruction logits, word position embedding). The `paper` preset is the paper's
+  settings with CLIP (it stops when CLIP cannot be loaded), and `paper_code` the optimiser of
+  the authors' released code (AdamW 1e-3, wd 5e-4).
+- Threads: OMP_WAIT_POLICY defaults to PASSIVE (idle OpenMP threads sleep instead of spinning),
+  so another busy process on the machine costs this one little extra CPU time.
 - Colour jitter is brightness/contrast/saturation only (no hue: hue jitter would change which
   colour a button is, which the instruction refers to).
 """
@@ -214,7 +219,8 @@ PRESETS: dict[str, dict] = {
     "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
     # CPU recipe: the paper's multi-variation setting (all 100 training variations of push_buttons,
     # unseen = the 100 test variations) in well under 30 minutes on 2 cores: 64 px, 20 demos per
-    # variation, 1500 iterations of batch 8, AdamW 1e-3 with warm-up and cosine decay, MiniLM (the
+    # variation, 2000 iterations of batch 8, AdamW 1e-3 with warm-up, constant (a cosine decay over
+    # 1500 iterations reached 75 % seen, constant 88 %: the grounding starts late), MiniLM (the
     # encoder it was measured with; CLIP cannot be downloaded everywhere). Three options of
     # model.py that are not in the paper make the colour words groundable at this scale (without
     # them the heatmap stays on all three buttons for 1500+ iterations): the heatmap cross-entropy,
@@ -223,8 +229,8 @@ PRESETS: dict[str, dict] = {
     "quick": dict(
         text_encoder="minilm", image_size=64, n_variations=0, demos_per_variation=20,
         recipe_model_args="loss_heatmap=0.02,grounding_logits=true,instr_position_embed=true",
-        iterations=1500, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
-        schedule="cosine", checkpoint_every=500, eval_every=500, eval_every_episodes=20, eval_episodes=100,
+        iterations=2000, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
+        schedule="constant", checkpoint_every=500, eval_every=500, eval_every_episodes=20, eval_episodes=100,
     ),
     # Seconds long: tests and notebooks.
     "tiny": dict(
@@ -906,6 +912,7 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
     bar = tqdm(total=cfg.iterations, initial=start, disable=not dist.main, desc="train", dynamic_ncols=True)
     metrics = run_dir / "metrics.jsonl"
     window, t_window, cpu_window, t_train = [], time.perf_counter(), time.process_time(), 0.0
+    t_start = time.perf_counter()  # wall clock of this invocation's loop (training + periodic evaluations)
     it = start
     net.train()
     while it < end:
@@ -937,7 +944,8 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
                       **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
                       "it_per_s": len(window) / max(time.perf_counter() - t_window, 1e-9),
                       "cpu_s_per_it": (time.process_time() - cpu_window) / len(window),  # all threads: robust to a busy machine
-                      "train_seconds": round(t_train, 2), **peak_memory_mb(device)}
+                      "train_seconds": round(t_train, 2), "wall_seconds": round(time.perf_counter() - t_start, 2),
+                      **peak_memory_mb(device)}
             bar.set_postfix(loss=f"{record['loss']:.4f}")
             if dist.main:
                 log_line(metrics, record)
@@ -946,7 +954,7 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
             checkpoint(run_dir, net, optimizer, it, config, cfg, dist)
         if cfg.eval_every and it % cfg.eval_every == 0 and it < cfg.iterations:
             if dist.main:
-                periodic_eval(net, config, encoder, cfg, it, metrics, device)
+                periodic_eval(net, config, encoder, cfg, it, metrics, device, time.perf_counter() - t_start)
             dist.barrier()
             net.train()
             t_window, cpu_window = time.perf_counter(), time.process_time()
@@ -997,11 +1005,12 @@ def checkpoint(run_dir: Path, net, optimizer, it: int, config: dict, cfg: TrainC
             save_checkpoint(run_dir / "snapshots" / f"iter_{it:08d}", net, None, it, None, config)
 
 
-def periodic_eval(net, config: dict, encoder, cfg: TrainConfig, it: int, metrics: Path, device) -> None:
+def periodic_eval(net, config: dict, encoder, cfg: TrainConfig, it: int, metrics: Path, device,
+                  wall_seconds: float = 0.0) -> None:
     """A few episodes per split with the in-memory model, logged for the learning curve."""
     import evaluate
     policy = evaluate.Policy(net, config, encoder, device)
-    record = {"iteration": it, "eval": {}}
+    record = {"iteration": it, "wall_seconds": round(wall_seconds, 2), "eval": {}}
     for split in evaluate.splits_for(config):
         res = evaluate.evaluate_policy(policy, config, split, cfg.eval_every_episodes, [cfg.seed], progress=False)
         o = res["overall"]

@@ -175,3 +175,20 @@ def test_heatmap_overlay_shows_a_one_pixel_peak_on_its_3x3_neighbourhood_only():
     assert (np.abs(red[3:6, 3:6] - 0.8 * 255) <= 1).all()  # alpha 0.8 on the dilated peak: (255 - 0) * 0.8 + 0
     assert red[0, 0] > 0 and red[1, 1] > 0 and red[2, 2] == 0 and red[8, 8] == 0
     assert (evaluate.heatmap_overlay(rgb, None, 1.0) == rgb).all()
+
+
+def test_learning_curve_table_from_metrics_jsonl(tmp_path, capsys):
+    lines = [{"iteration": 480, "loss": 0.5, "position_error_m": 0.05, "wall_seconds": 200.0},
+             {"iteration": 500, "loss": 0.4, "position_error_m": 0.04, "wall_seconds": 210.0},
+             {"iteration": 500, "wall_seconds": 240.0, "eval": {
+                 "seen": {"success_rate": 0.5, "n_episodes": 20, "ci95": list(evaluate.wilson_interval(10, 20))},
+                 "unseen": {"success_rate": 0.25, "n_episodes": 20, "ci95": list(evaluate.wilson_interval(5, 20))}}}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    evaluate.main(["--curve", str(tmp_path)])
+    row = capsys.readouterr().out.strip().splitlines()[-1]
+    lo, hi = evaluate.wilson_interval(10, 20)
+    assert row.startswith("| 500 | 4.0 min | 40.0 mm | 0.4000 | 50.0 (")
+    assert f"50.0 ({100 * lo:.1f}-{100 * hi:.1f}, 20)" in row and "| 25.0 (" in row
+    (tmp_path / "metrics.jsonl").write_text("{not json\n")
+    with pytest.raises(ValueError, match=r"metrics.jsonl:1"):
+        evaluate.learning_curve(tmp_path)

@@ -898,7 +898,12 @@ class _Lock:
 
 
 def _settings(image_size: tuple[int, int], cameras: Sequence[str], dense: bool) -> dict:
-    return {"image_size": list(image_size), "cameras": list(cameras), "dense": bool(dense)}
+    """What makes two generated datasets incompatible: image size, cameras, dense recording, and
+    where sim.py's shoulder cameras stand (a cache made before they moved must not be reused)."""
+    sim = _sim()
+    shoulder = {"pos": [round(float(x), 6) for x in sim.SHOULDER_POS], "look": [round(float(x), 6) for x in sim.SHOULDER_LOOK],
+                "fovy": float(sim.SHOULDER_FOVY)}
+    return {"image_size": list(image_size), "cameras": list(cameras), "dense": bool(dense), "shoulder_cameras": shoulder}
 
 
 def write_metadata(out: str | Path, task: str, settings: dict) -> dict:

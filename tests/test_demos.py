@@ -428,6 +428,14 @@ def test_generate_is_idempotent_and_rejects_other_settings(dataset):
         demos.generate("push_buttons", variations, 2, root, image_size=32, progress=False)
 
 
+def test_a_cache_made_with_other_shoulder_cameras_is_refused_not_reused(dataset, monkeypatch):
+    """sim.py's camera poses are part of a dataset's settings: after they move, a cached dataset
+    would show other views than the evaluation, so generation stops and names the dataset."""
+    monkeypatch.setattr(sim, "SHOULDER_FOVY", sim.SHOULDER_FOVY + 1.0)
+    with pytest.raises(ValueError, match=r"shoulder_cameras.*Use another --out or delete"):
+        demos.generate("push_buttons", dataset["variations"], 2, dataset["root"], image_size=SIZE, progress=False)
+
+
 def test_episode_dataset_pads_to_max_steps_with_mask(dataset):
     root, variations = dataset["root"], dataset["variations"]
     ds = demos.EpisodeDataset(root, ["push_buttons"], variations={"push_buttons": variations})

@@ -11,8 +11,8 @@ changes its state or velocities of joints are close to zero"). This module
   push_button 2 (above, press); push_buttons 3 per button minus 1 (above, press, back up; 2/5/8);
   tower 6 per cube minus 1 (above at travel height, grasp, up, over the target, place + open,
   up; 5/11/17);
-* implements RLBench's keyframe rule, `keyframes(gripper_open, joint_velocities)` (REFERENCE.md
-  section 3), which turns a dense recording (a 10 Hz real-robot trajectory, or the sim's 20 Hz
+* implements RLBench's keyframe rule, `keyframes(gripper_open, joint_velocities)` (as the
+  authors' code applies it to RLBench demos), which turns a dense recording (a 10 Hz real-robot trajectory, or the sim's 20 Hz
   `--dense` recording) into keyframes, and `macro_steps()`, which also merges the runs of
   keyframes a move-then-gripper step leaves at one pose, so that it recovers the expert's steps;
 * stores one compressed, atomically written `.npz` per episode and loads them back for training
@@ -130,7 +130,7 @@ def is_demo_seed(seed: int) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------
-# Keyframes: RLBench's macro-step rule (REFERENCE.md section 3)
+# Keyframes: RLBench's macro-step rule (its keypoint discovery, as the authors' code uses it)
 # ----------------------------------------------------------------------------------------------
 def keyframes(gripper_open: Sequence[float] | np.ndarray, joint_velocities: Sequence | np.ndarray,
               stop_delta: float = 0.1, stop_buffer: int = 4) -> list[int]:

@@ -56,7 +56,7 @@ Options that are not in the paper (all off in every preset of the paper's tables
     authors' code (the paper does not mention it).
   * unet_depth: tokens per 2^depth pixels (4 = the paper's 16-pixel patches).
 
-Deviations from the authors' code (REFERENCE.md Sec. 2):
+Deviations from the authors' released code (the CoRL 2022 release):
   * Instruction padding and episode padding are masked (their code did not mask instruction
     padding), so outputs do not depend on how many padding tokens a batch has.
   * Attention is computed only where the block-causal mask allows it: step t's queries see

@@ -705,7 +705,7 @@ class ModbusRegisters:
 
 
 class RG2Gripper(Gripper):
-    """OnRobot RG2 through the Compute Box (REFERENCE.md sec. 4): register 0 target force (0.1 N),
+    """OnRobot RG2 through the Compute Box (OnRobot's Compute Box Modbus register map): register 0 target force (0.1 N),
     1 target width (0.1 mm), 2 control (1 = grip, 8 = stop); 267 actual width, 268 status
     (bit 0 busy, bit 1 grip detected)."""
     REG_FORCE, REG_WIDTH, REG_CONTROL, REG_ACTUAL_WIDTH, REG_STATUS = 0, 1, 2, 267, 268

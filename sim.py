@@ -50,7 +50,7 @@ Further details of the API
 Deviations from the paper
     * MuJoCo instead of CoppeliaSim/PyRep/RLBench; all geometry is primitive (boxes, capsules,
       cylinders, spheres), no meshes; tasks are tabletop analogues of the RLBench ones.
-    * A UR5 kinematic chain (DH of REFERENCE.md sec. 4) with an RG2-like parallel gripper, not a
+    * A UR5 kinematic chain (Universal Robots' published DH parameters) with an RG2-like parallel gripper, not a
       Franka Panda; joint position actuators with gravity compensation.
     * The OMPL planner is replaced by damped-least-squares IK (up to 10 random restarts, seeded from
       the env rng) and a minimum-jerk joint-space path simulated with physics: no collision
@@ -95,7 +95,7 @@ import numpy as np
 CAMERAS = ("left_shoulder", "right_shoulder", "wrist")
 CATEGORIES = ("planning", "tools", "long_term", "rotation_invariant", "motion_planner",
               "multimodal", "precision", "screw", "visual_occlusion")  # appendix B
-PALETTE: dict[str, tuple[float, float, float]] = {  # RLBench's 20 colours (REFERENCE.md sec. 3)
+PALETTE: dict[str, tuple[float, float, float]] = {  # RLBench's 20 colours (its colour list for variations)
     "red": (1, 0, 0), "maroon": (.5, 0, 0), "lime": (0, 1, 0), "green": (0, .5, 0),
     "blue": (0, 0, 1), "navy": (0, 0, .5), "yellow": (1, 1, 0), "cyan": (0, 1, 1),
     "magenta": (1, 0, 1), "silver": (.75, .75, .75), "gray": (.5, .5, .5), "orange": (1, .5, 0),
@@ -112,7 +112,7 @@ COLOURS = tuple(PALETTE)
 WORKSPACE = (np.array([0.15, -0.55, 0.0]), np.array([0.85, 0.55, 0.65]))  # TCP position box (m)
 DOWN_QUAT = np.array([1.0, 0.0, 0.0, 0.0])  # xyzw: gripper z pointing to world -z
 HOME_TCP = np.array([0.35, 0.0, 0.35])  # TCP position of the home pose (gripper down)
-# UR5 DH parameters (REFERENCE.md sec. 4): T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)
+# UR5 DH parameters (Universal Robots' published values): T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)
 UR5_D = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
 UR5_A = (0.0, -0.425, -0.39225, 0.0, 0.0, 0.0)
 UR5_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)

@@ -215,7 +215,7 @@ class TrainConfig:
 # The dataclass defaults are the paper's settings; presets override some of them.
 PRESETS: dict[str, dict] = {
     "paper": dict(eval_episodes=500),  # the paper evaluates 500 episodes per task
-    # The optimiser of the authors' released code (REFERENCE.md section 2).
+    # The optimiser of the authors' released code.
     "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
     # CPU recipe: the paper's multi-variation setting (all 100 training variations of push_buttons,
     # unseen = the 100 test variations) in well under 30 minutes on 2 cores: 64 px, 20 demos per

@@ -23,10 +23,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 # ----------------------------------------------------------------------------------------------
-# Keyframes: against a literal re-statement of REFERENCE.md section 3
+# Keyframes: against a literal re-statement of RLBench's rule
 # ----------------------------------------------------------------------------------------------
 def keyframes_literal(gripper_open, joint_velocities, before_start="clamp"):
-    """REFERENCE.md sec. 3, sentence by sentence, written independently of demos.keyframes.
+    """RLBench's keyframe rule, sentence by sentence, written independently of demos.keyframes.
 
     before_start="wrap" reads frames i-2, i-1 < 0 from the end of the list, as RLBench's code does
     with Python's negative indices; "clamp" reads frame 0 instead (demos.keyframes' choice)."""

@@ -59,7 +59,7 @@ def quat_angle_deg(q1_xyzw, q2_xyzw) -> float:
 
 # --- kinematics ----------------------------------------------------------------------------
 def dh_forward(q):
-    """Independent UR5 DH forward kinematics (REFERENCE.md sec. 4), mounted rotated by pi about z,
+    """Independent UR5 DH forward kinematics (Universal Robots' published DH parameters), mounted rotated by pi about z,
     plus the 0.125 m flange -> TCP offset along the tool z axis."""
     d = [0.089159, 0, 0, 0.10915, 0.09465, 0.0823]
     a = [0, -0.425, -0.39225, 0, 0, 0]

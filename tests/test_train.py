@@ -322,3 +322,19 @@ def test_ddp_two_gloo_processes_equal_one_process_with_the_same_global_batch(tmp
         assert torch.allclose(o1[key], o2[key], atol=1e-4), key
     w0 = weights(tmp_path / "ddp")
     assert max((w0[k] - v).abs().max().item() for k, v in weights(single).items()) < 1e-2
+
+
+def test_every_model_preset_trains_with_the_quick_recipe_options():
+    """The quick recipe's model options apply on top of any --model row (its ablations)."""
+    options = train.parse_overrides(train.PRESETS["quick"]["recipe_model_args"], hive.ModelConfig)
+    assert options == {"loss_heatmap": 0.02, "grounding_logits": True, "instr_position_embed": True}
+    for name in ("hiveformer", "R1", "R4", "R6", "no_history", "no_instruction", "instr_avg", "one_view"):
+        torch.manual_seed(0)
+        cfg = hive.ModelConfig.preset(name, image_size=32, n_tasks=1, max_steps=8, **options)
+        net = hive.Hiveformer(cfg).train()
+        b = hive.dummy_batch(cfg, 2, 2)
+        b["task_id"].zero_()
+        loss, metrics = hive.compute_loss(net(b), b, cfg)
+        loss.backward()
+        assert np.isfinite(metrics["loss"]) and metrics["heatmap_ce"] > 0, name
+        assert net.ground_tok.weight.grad.abs().sum() > 0, name

@@ -792,6 +792,7 @@ def main(argv: list[str] | None = None) -> dict:
     add_dataclass_args(parser, EvalConfig)
     args = parser.parse_args(argv)
     cfg = dataclasses.replace(EvalConfig(), **given_args(args, EvalConfig))
+    hive.keep_freed_memory()  # reuse freed blocks instead of re-faulting them from the kernel (model.py)
     try:
         if cfg.curve:
             print(learning_curve(cfg.curve))

@@ -1357,6 +1357,32 @@ def encoder_from_config(config: dict) -> TextEncoder:
     return TextEncoder.from_state(state)
 
 
+def keep_freed_memory() -> bool:
+    """Keep memory that PyTorch frees inside the process, so the next training step reuses it.
+
+    glibc's malloc serves every block above its mmap threshold (at most 32 MiB) with a fresh
+    mmap and unmaps it on free. A CPU training step allocates and frees its activations and
+    gradients every iteration, so the kernel hands the same ~350 MB back page by page each
+    time: at the quick shapes (B 8, T 6, K 3, 64 px) about 90-100 thousand page faults and
+    0.3-0.4 CPU-s of kernel time per step, a quarter of its CPU time. With mmap and trimming
+    off (mallopt M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 1 GiB) freed blocks stay in the heap: the
+    same step took 0.44 s instead of 0.54 s on a 2-core AMD EPYC, bit-identical results, peak
+    RSS +12 % (`python model.py --bench` prints both with and without; the README, "Speed").
+    Linux with glibc only; elsewhere (macOS, Windows, musl) it does nothing and returns False.
+    Process-wide and not undone: the programs call it once at start (train.train, evaluate.main).
+    """
+    import ctypes
+    import platform
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # <malloc.h>
+    return bool(libc.mallopt(M_MMAP_MAX, 0)) and bool(libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
+
+
 def choose_device(name: str, local_rank: int = 0) -> torch.device:
     """auto: cuda, then mps, then cpu."""
     if name == "auto":
@@ -1401,18 +1427,21 @@ def count_parameters(model: nn.Module) -> dict[str, int]:
     return parts
 
 
-def bench(cfg: ModelConfig, batch_size: int = 8, steps: int = 6, repeats: int = 5, threads: int = 2) -> dict[str, float]:
-    """Median time of one training step (forward + loss + backward + AdamW) and inference costs."""
+def bench(cfg: ModelConfig, batch_size: int = 8, steps: int = 6, repeats: int = 5, threads: int = 2,
+          keep_memory: bool = True) -> dict[str, float]:
+    """Median time of one training step (forward + loss + backward + AdamW) and inference costs;
+    keep_memory: as the programs run (`keep_freed_memory`), False: glibc's default malloc."""
     import resource
+    kept = keep_freed_memory() if keep_memory else False
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = Hiveformer(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     batch = dummy_batch(cfg, batch_size, steps, n_tokens=16, pad_tokens=CLIP_PAD_TO - 16)
     cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])  # user + system CPU seconds
-    times, fwd, cpus = [], [], []
+    times, fwd, cpus, faults = [], [], [], []
     for _ in range(repeats + 1):  # the first run is a warm-up
-        t0, c0 = time.perf_counter(), cpu()
+        t0, c0, f0 = time.perf_counter(), cpu(), resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         loss, _ = compute_loss(model(batch), batch, cfg)
         t1 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
@@ -1421,6 +1450,7 @@ def bench(cfg: ModelConfig, batch_size: int = 8, steps: int = 6, repeats: int = 
         times.append(time.perf_counter() - t0)
         fwd.append(t1 - t0)
         cpus.append(cpu() - c0)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2  # Linux: KiB -> GiB
     model.eval()
     ep = dummy_batch(cfg, 1, steps)
@@ -1435,6 +1465,7 @@ def bench(cfg: ModelConfig, batch_size: int = 8, steps: int = 6, repeats: int = 
     return {"step_s": float(np.median(times[1:])), "forward_s": float(np.median(fwd[1:])),
             "all_steps_s": [round(t, 3) for t in times[1:]],
             "cpu_s": float(np.median(cpus[1:])), "peak_rss_gb": peak_gb,
+            "page_faults": int(np.median(faults[1:])), "freed_memory_kept": kept,
             "episode_inference_s": float(np.median(ep_times)), "parameters": count_parameters(model)["total"],
             "step_gflop": step_flops(model, batch) / 1e9, "matmul_gflops": matmul_gflops(),
             "parts_s": profile_parts(model, batch, repeats)}
@@ -1523,6 +1554,8 @@ def main():
     parser.add_argument("--steps", type=int, default=6, help="bench: steps per episode")
     parser.add_argument("--repeats", type=int, default=5, help="bench: timed steps (after one warm-up)")
     parser.add_argument("--threads", type=int, default=2, help="bench: torch threads")
+    parser.add_argument("--default-malloc", action="store_true", help="bench: leave glibc's malloc as it is "
+                        "(without keep_freed_memory, which the programs call)")
     parser.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
     parser.error = lambda message: parser.exit(2, f"{parser.prog}: error: {message} (python model.py --help lists "
                                                   f"the options)\n")  # one line, without the 30-line usage
@@ -1557,13 +1590,14 @@ def main():
         raise SystemExit(f"model.py: error: {why}") from None
     if args.bench:
         load0 = os.getloadavg()[0]
-        r = bench(cfg, args.batch_size, args.steps, args.repeats, args.threads)
+        r = bench(cfg, args.batch_size, args.steps, args.repeats, args.threads, not args.default_malloc)
         print(f"preset={args.preset} B={args.batch_size} T={args.steps} K={len(cfg.cameras)} "
               f"{cfg.image_size}x{cfg.image_size} threads={args.threads}  (1-min load average "
               f"{load0:.1f} -> {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs: other jobs inflate the times)")
         print(f"train step (fwd+loss+bwd+AdamW): median {r['step_s']:.3f} s  (forward {r['forward_s']:.3f} s; "
               f"runs {r['all_steps_s']})")
-        print(f"CPU time per step (all threads): median {r['cpu_s']:.3f} s")
+        print(f"CPU time per step (all threads): median {r['cpu_s']:.3f} s; page faults per step {r['page_faults']:,} "
+              f"(freed memory kept in the process: {r['freed_memory_kept']})")
         print(f"peak RSS: {r['peak_rss_gb']:.3f} GiB   parameters: {r['parameters']:,}")
         print(f"inference: one {args.steps}-step episode with the history cache: {r['episode_inference_s']:.3f} s")
         flops = r["step_gflop"] / r["step_s"]

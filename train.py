@@ -775,6 +775,7 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
     """Train (or resume) one run; returns its folder. Rank 0 evaluates the final checkpoint (and
     exports it to cfg.export; `command` is the command line recorded there)."""
     validate_config(cfg)
+    hive.keep_freed_memory()  # glibc would hand each step's activations back to the kernel: a quarter of the CPU time
     dist, device = setup_distributed(cfg.device)
     seed_everything(cfg.seed + dist.rank)
     if cfg.resume and not (Path(cfg.resume) / "checkpoint.json").is_file():

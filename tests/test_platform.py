@@ -93,3 +93,45 @@ def test_no_module_other_than_sim_sets_mujoco_gl():
             assert len(writes) == 1 and writes[0] in list(ast.walk(helper)), [w.lineno for w in writes]
         else:
             assert not writes, f"{name}:{writes[0].lineno}: sets MUJOCO_GL itself; leave it to sim.set_default_mujoco_gl"
+
+
+# --- model.keep_freed_memory: freed tensors are reused, not re-faulted from the kernel ---------
+FAULTS_SCRIPT = """
+import resource, sys, torch
+sys.path.insert(0, {repo!r})
+import model
+kept = model.keep_freed_memory() if {keep} else False
+def round_trip():  # a 64 MiB activation, written and freed, as a training step does
+    x = torch.empty(16 * 1024 * 1024); x.fill_(1.0); del x
+for _ in range(5):  # warm-up: the heap grows to its steady size over the first few steps
+    round_trip()
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(3):
+    round_trip()
+print(kept, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) // 3)
+"""
+
+
+def _faults_per_round_trip(keep: bool) -> tuple[bool, int]:
+    out = subprocess.run([sys.executable, "-c", FAULTS_SCRIPT.format(repo=str(REPO), keep=keep)],
+                         capture_output=True, text=True, check=True).stdout.split()
+    return out[0] == "True", int(out[1])
+
+
+@pytest.mark.skipif(not (sys.platform == "linux" and __import__("platform").libc_ver()[0] == "glibc"),
+                    reason="mallopt is glibc's")
+def test_keep_freed_memory_stops_each_step_refaulting_its_activations():
+    # Oracle: the kernel's own page-fault counter. 64 MiB is 16384 pages of 4 KiB; glibc's default
+    # malloc mmaps such a block and unmaps it on free, so every reuse faults all of them in again.
+    kept_default, faults_default = _faults_per_round_trip(keep=False)
+    kept, faults = _faults_per_round_trip(keep=True)
+    assert not kept_default and kept
+    assert faults_default >= 16384 * 0.9
+    assert faults < 16384 * 0.05  # the freed block stayed in the heap and was reused
+
+
+def test_keep_freed_memory_is_a_no_op_without_glibc(monkeypatch):
+    import platform
+    import model
+    monkeypatch.setattr(platform, "system", lambda: "Darwin")
+    assert model.keep_freed_memory() is False

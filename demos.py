@@ -12,9 +12,10 @@ changes its state or velocities of joints are close to zero"). This module
   tower 6 per cube minus 1 (above at travel height, grasp, up, over the target, place + open,
   up; 5/11/17);
 * implements RLBench's keyframe rule, `keyframes(gripper_open, joint_velocities)` (as the
-  authors' code applies it to RLBench demos), which turns a dense recording (a 10 Hz real-robot trajectory, or the sim's 20 Hz
-  `--dense` recording) into keyframes, and `macro_steps()`, which also merges the runs of
-  keyframes a move-then-gripper step leaves at one pose, so that it recovers the expert's steps;
+  authors' code applies it to RLBench demos), which turns a dense recording (a 10 Hz real-robot
+  trajectory, or the sim's 20 Hz `--dense` recording) into keyframes, and `macro_steps()`, which
+  also merges the runs of keyframes a move-then-gripper step leaves at one pose, so that it
+  recovers the expert's steps;
 * stores one compressed, atomically written `.npz` per episode and loads them back for training
   (`load_episode`, `EpisodeDataset`, `collate_episodes`); `generate()` is the idempotent,
   resumable, parallel producer that train.py calls. It heals a damaged dataset: an episode file
@@ -77,12 +78,11 @@ from __future__ import annotations
 import os
 
 # MUJOCO_GL: sim.py sets the platform default (sim.set_default_mujoco_gl) before it imports mujoco
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep: a busy CPU no longer doubles CPU time (README)
+# before torch: idle OpenMP threads sleep, not spin (docs/results.md, "Threads")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import argparse
 import concurrent.futures
 import ctypes
-import dataclasses
 import functools
 import hashlib
 import io
@@ -106,6 +106,9 @@ from typing import Any, BinaryIO, Callable, Iterator, Sequence
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+from tqdm import tqdm
+
+import sim
 
 try:  # POSIX advisory locks keep two concurrent generate() calls off the same dataset
     import fcntl
@@ -116,13 +119,6 @@ REPO = Path(__file__).resolve().parent
 EPISODE_FORMAT = 1  # bump when the episode file layout changes
 ZIP_DATE = (1980, 1, 1, 0, 0, 0)  # fixed zip timestamp: identical episodes -> identical bytes
 ZLIB_LEVEL = 6  # deflate level (zlib's default): 14% smaller than 1 for +0.06 s per 8-step 128x128 episode
-
-
-def _sim():
-    """The simulator, imported on first use so that keyframes() and the loaders work without
-    MuJoCo (robot.py keyframing a real recording, training from real-robot data)."""
-    import sim
-    return sim
 
 
 # ----------------------------------------------------------------------------------------------
@@ -249,7 +245,7 @@ REPAIR_HINT = ("Rerun the demos.py (or train.py) command that made this dataset:
 
 def _write_bytes(path: str | Path, data: bytes) -> None:
     """`data` to `path` with the project's one atomic writer (sim.atomic_write)."""
-    _sim().atomic_write(path, lambda p: p.write_bytes(data))
+    sim.atomic_write(path, lambda p: p.write_bytes(data))
 
 
 def pcd_from_depth(depth: np.ndarray, intrinsics: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
@@ -420,7 +416,7 @@ def expert(task: str) -> Callable[[Expert], Expert]:
 def act(xyz: Sequence[float], quat: Sequence[float] | None = None, gripper_open: float = 1.0) -> np.ndarray:
     """One macro-step action: target TCP position xyz, orientation quaternion xyzw (default: the
     gripper pointing down, sim.DOWN_QUAT), gripper state (1 open, 0 closed)."""
-    quat = _sim().DOWN_QUAT if quat is None else quat
+    quat = sim.DOWN_QUAT if quat is None else quat
     return np.concatenate([np.asarray(xyz, np.float64), np.asarray(quat, np.float64),
                            [float(gripper_open)]]).astype(np.float32)
 
@@ -528,16 +524,6 @@ def forward_yaw(yaw: float) -> np.ndarray:
     return np.array([c * r, s * r, c * r, -s * r])
 
 
-def _rotation(quat_xyzw: Sequence[float]) -> np.ndarray:
-    sim = _sim()
-    return sim.quat_to_mat(sim.xyzw_to_wxyz(quat_xyzw))
-
-
-def _quat_xyzw(mat: np.ndarray) -> np.ndarray:
-    sim = _sim()
-    return sim.wxyz_to_xyzw(sim.mat_to_quat(mat))
-
-
 @expert("pick_and_lift")
 def pick_and_lift_expert(env, rng):
     """3 steps, the gripper pointing down with no turn (rotation-invariant): above the red cube,
@@ -598,11 +584,11 @@ def put_knife_on_chopping_board_expert(env, rng):
     yaw = yaw_b + math.pi * round((yaw_k - yaw_b) / math.pi)  # the board axis direction closest to the knife's
     R_goal = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
     mid = 0.5 * (knife["tip"] + knife["end"]) - knife["pos"]  # origin -> extent centre (world)
-    origin = np.asarray(board["pos"], np.float64) - R_goal @ (_rotation(knife["quat"]).T @ mid)
+    origin = np.asarray(board["pos"], np.float64) - R_goal @ (sim.quat_to_matrix(knife["quat"]).T @ mid)
     origin[2] = board["pos"][2] + knife["handle_size"][2] + 0.005
-    R_k, R_t = _rotation(knife["quat"]), _rotation(p["tcp_pose"][3:])
+    R_k, R_t = sim.quat_to_matrix(knife["quat"]), sim.quat_to_matrix(p["tcp_pose"][3:])
     tcp = origin + R_goal @ (R_k.T @ (p["tcp_pose"][:3] - knife["pos"]))  # keep the grasp: T_goal T_knife^-1 T_tcp
-    q_goal = _quat_xyzw(R_goal @ R_k.T @ R_t)
+    q_goal = sim.matrix_to_quat(R_goal @ R_k.T @ R_t)
     yield act(tcp + [0, 0, 0.1], q_goal, CLOSED)
     yield act(tcp, q_goal, OPEN)
 
@@ -842,7 +828,7 @@ _ENVS: dict[tuple, Any] = {}  # per-process env cache: one env per (task, image 
 def _env_for(task: str, image_size: tuple[int, int], cameras: tuple[str, ...], dense: bool):
     key = (task, image_size, cameras, dense)
     if key not in _ENVS:
-        _ENVS[key] = _sim().make(task, image_size=image_size, cameras=cameras, render_depth=True,
+        _ENVS[key] = sim.make(task, image_size=image_size, cameras=cameras, render_depth=True,
                                  record_dense=dense)
     return _ENVS[key]
 
@@ -878,7 +864,6 @@ def produce_episode(job: Job) -> dict[str, Any]:
 
 def resolve_variations(task: str, variations: str | int | Sequence[int]) -> list[int]:
     """'train' | 'test' | 'all' | '0,3,7' | int | list of ints -> sorted list of variation ids."""
-    sim = _sim()
     if isinstance(variations, str) and variations in ("train", "test", "all"):
         return [int(v) for v in sim.variation_ids(task, variations)]
     if isinstance(variations, str):
@@ -899,7 +884,6 @@ def resolve_variations(task: str, variations: str | int | Sequence[int]) -> list
 
 def resolve_tasks(task: str | Sequence[str] = "", task_set: str = "") -> list[str]:
     """A task name, comma list or list of names, or a task set name -> list of known task names."""
-    sim = _sim()
     if task_set:
         try:
             tasks = list(sim.TASK_SETS[task_set])
@@ -1008,10 +992,11 @@ class _Lock:
 def _settings(image_size: tuple[int, int], cameras: Sequence[str], dense: bool) -> dict:
     """What makes two generated datasets incompatible: image size, cameras, dense recording, and
     where sim.py's shoulder cameras stand (a cache made before they moved must not be reused)."""
-    sim = _sim()
-    shoulder = {"pos": [round(float(x), 6) for x in sim.SHOULDER_POS], "look": [round(float(x), 6) for x in sim.SHOULDER_LOOK],
+    shoulder = {"pos": [round(float(x), 6) for x in sim.SHOULDER_POS],
+                "look": [round(float(x), 6) for x in sim.SHOULDER_LOOK],
                 "fovy": float(sim.SHOULDER_FOVY)}
-    return {"image_size": list(image_size), "cameras": list(cameras), "dense": bool(dense), "shoulder_cameras": shoulder}
+    return {"image_size": list(image_size), "cameras": list(cameras), "dense": bool(dense),
+            "shoulder_cameras": shoulder}
 
 
 METADATA = "metadata.json"
@@ -1057,7 +1042,6 @@ def write_metadata(out: str | Path, task: str, settings: dict, verified: dict[st
     '<variation>/<file name>' -> entry of the files the caller has just checked or written; the
     others are checked here (cheaply when an intact previous metadata.json recorded their CRC-32).
     A damaged episode file is left out, with a DataRepairWarning naming it."""
-    sim = _sim()
     root = Path(out) / task
     try:
         previous = _load_metadata(root / METADATA)
@@ -1194,7 +1178,6 @@ def generate(task: str | Sequence[str], variations: str | int | Sequence[int] = 
     or whose bytes differ from the CRC-32 metadata.json recorded is regenerated (the same seed
     gives the same bytes), and a damaged metadata.json is rebuilt from the episodes, each with a
     DataRepairWarning naming the file."""
-    sim = _sim()
     out = Path(out)
     cameras = tuple(sim.CAMERAS if cameras is None else
                     ([c.strip() for c in cameras.split(",")] if isinstance(cameras, str) else cameras))
@@ -1269,7 +1252,6 @@ def _run_jobs(jobs: list[Job], workers: int, progress: bool) -> list[dict]:
     results. A dead worker ends the run with a RuntimeError (the finished episodes are kept)."""
     if not jobs:
         return []
-    from tqdm import tqdm
     bar = tqdm(total=len(jobs), desc="demos", unit="ep", disable=not progress, dynamic_ncols=True)
     results: list[dict] = []
 
@@ -1311,7 +1293,7 @@ def verify_episode(path: str | Path) -> dict[str, Any]:
     ep = load_episode(path)
     # same record_dense as the recording: sim.py renders kinematics one physics step stale unless
     # record_dense refreshed them (a ~1e-7 m difference, but not bit-identical images)
-    env = _sim().make(ep["task"], image_size=tuple(ep["image_size"]), cameras=tuple(ep["cameras"]),
+    env = sim.make(ep["task"], image_size=tuple(ep["image_size"]), cameras=tuple(ep["cameras"]),
                       render_depth=True, record_dense=bool(ep.get("dense", False)))
     obs, info = env.reset(seed=int(ep["seed"]), options={"variation": int(ep["variation"])})
     identical = True
@@ -1414,7 +1396,8 @@ class EpisodeDataset(Dataset):
         return item
 
 
-def dataset_seeds(root: str | Path, variations: dict[str, Sequence[int]] | None = None) -> dict[str, dict[str, list[int]]]:
+def dataset_seeds(root: str | Path,
+                  variations: dict[str, Sequence[int]] | None = None) -> dict[str, dict[str, list[int]]]:
     """Seeds of the stored episodes, {task: {variation id: [seed of episode 0, 1, ...]}}, read from
     <root>/<task>/metadata.json (for a run's config, and for evaluate.py to prove disjointness)."""
     root = Path(root)
@@ -1439,7 +1422,6 @@ def collate_episodes(batch: list[dict[str, Any]]) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------------
 def variation_families(task: str) -> dict[str, list[int]]:
     """push_buttons / tower: variation ids grouped by sequence length (1, 2, 3); others: {"all": [0]}."""
-    sim = _sim()
     ids = [int(v) for v in sim.variation_ids(task, "all")]
     if len(ids) == 1:
         return {"all": ids}
@@ -1455,8 +1437,6 @@ def expert_table(tasks: Sequence[str], episodes: int = 100, image_size: int = 32
                  progress: bool = True) -> list[dict[str, Any]]:
     """Success rate and mean macro-steps of every expert, first attempt of each demo seed, over
     `episodes` episodes per task and variation family (variations cycled within the family)."""
-    from tqdm import tqdm
-    sim = _sim()
     rows = []
     for task in tasks:
         env = sim.make(task, image_size=image_size, cameras=sim.CAMERAS, render_depth=True)
@@ -1487,39 +1467,28 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 # ----------------------------------------------------------------------------------------------
 # CLI
 # ----------------------------------------------------------------------------------------------
-def _f(default: Any, help: str) -> Any:
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass
 class DemoConfig:
-    """Command-line options of demos.py (one flag per field)."""
-    task: str = _f("", "task name or comma-separated names (default: push_buttons; for "
-                       "--expert-table: every task with an expert)")
-    task_set: str = _f("", "a task set of sim.TASK_SETS (e.g. 10tasks); overrides --task")
-    variations: str = _f("train", "train | test | all | comma-separated variation ids")
-    episodes_per_variation: int = _f(10, "successful episodes to store per variation")
-    workers: int = _f(1, "parallel worker processes (each with its own simulator)")
-    out: str = _f("data", "dataset root: <out>/<task>/<variation>/episode_<n>.npz")
-    image_size: int = _f(128, "square camera image size in pixels (--expert-table: at most 32)")
-    cameras: str = _f("left_shoulder,right_shoulder,wrist", "comma-separated camera names")
-    dense: bool = _f(False, "also store the per-tick trajectory (for keyframe discovery)")
-    verify: bool = _f(False, "after generating, replay every requested episode and check success")
-    expert_table: bool = _f(False, "print the experts' success table instead of generating")
-    episodes: int = _f(100, "episodes per task and variation family for --expert-table")
+    """Command-line options of demos.py (one flag per field, its comment the help)."""
+    # task name or comma-separated names (default: push_buttons; for --expert-table: every task with
+    # an expert)
+    task: str = ""
+    task_set: str = ""  # a task set of sim.TASK_SETS (e.g. 10tasks); overrides --task
+    variations: str = "train"  # train | test | all | comma-separated variation ids
+    episodes_per_variation: int = 10  # successful episodes to store per variation
+    workers: int = 1  # parallel worker processes (each with its own simulator)
+    out: str = "data"  # dataset root: <out>/<task>/<variation>/episode_<n>.npz
+    image_size: int = 128  # square camera image size in pixels (--expert-table: at most 32)
+    cameras: str = "left_shoulder,right_shoulder,wrist"  # comma-separated camera names
+    dense: bool = False  # also store the per-tick trajectory (for keyframe discovery)
+    verify: bool = False  # after generating, replay every requested episode and check success
+    expert_table: bool = False  # print the experts' success table instead of generating
+    episodes: int = 100  # episodes per task and variation family for --expert-table
 
 
-def parse_args(argv: Sequence[str] | None = None) -> DemoConfig:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for f in dataclasses.fields(DemoConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true", help=f.metadata["help"])
-        else:
-            typ = {"int": int, "str": str}.get(f.type, f.type)
-            parser.add_argument(flag, type=typ, default=f.default, help=f.metadata["help"])
-    return DemoConfig(**vars(parser.parse_args(argv)))
+def parse_args(argv: Sequence[str] | None = None) -> tuple[DemoConfig, bool]:
+    """demos.py's command line (sim.parse_cli): the config and --debug."""
+    return sim.parse_cli(DemoConfig, argv, "demos.py", __doc__.split("\n")[0])
 
 
 def _one_line_warning(message, category, filename, lineno, line=None) -> str:
@@ -1533,18 +1502,20 @@ _default_formatwarning = warnings.formatwarning
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    cfg = parse_args(argv)
+    cfg, debug = parse_args(argv)
     warnings.formatwarning = _one_line_warning
     try:
         run(cfg)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:  # bad input, dead worker: one clear line
-        sys.exit(f"demos.py: error: {e}")
+    except sim.USER_ERRORS as e:  # bad input, a missing file, a dead worker: one clear line
+        if debug:
+            raise
+        sim.fail("demos.py", e)
 
 
 def run(cfg: DemoConfig) -> None:
     if cfg.expert_table:
         tasks = (resolve_tasks(cfg.task, cfg.task_set) if (cfg.task or cfg.task_set)
-                 else [t for t in _sim().TASKS if t in EXPERTS])
+                 else [t for t in sim.TASKS if t in EXPERTS])
         rows = expert_table(tasks, cfg.episodes, image_size=min(cfg.image_size, 32))
         print(format_table(rows))
         return
@@ -1563,7 +1534,6 @@ def run(cfg: DemoConfig) -> None:
         bad = []
         paths = [episode_path(out, t, v, n) for t in tasks for v in resolve_variations(t, cfg.variations)
                  for n in range(cfg.episodes_per_variation)]
-        from tqdm import tqdm
         for p in tqdm(paths, desc="verify", unit="ep"):
             r = verify_episode(p)
             if not (r["success"] and r["identical_obs"]):

@@ -13,8 +13,8 @@ appendix D / Table 7 (seen vs unseen variations; synthetic, corrupted and human 
 Errors: a user error (a bad option value such as --episodes 0, a missing or damaged checkpoint,
 a malformed instruction file) prints one line "evaluate.py: error: ..." naming the value and the
 fix, and exits with status 2 (as argparse does for its own usage errors); --debug shows the
-traceback instead. The options are checked before the checkpoint is loaded. These command-line helpers
-(CLIParser, fail, USER_ERRORS, add_dataclass_args) serve train.py too, which imports this module.
+traceback instead. The options are checked before the checkpoint is loaded. The command line is
+sim.parse_cli's, as for every program here: one --option per EvalConfig field, its comment the help.
 
 Python:
     policy = evaluate.load_policy("runs/X")        # what robot.py uses
@@ -64,17 +64,13 @@ from __future__ import annotations
 import os
 
 # MUJOCO_GL: sim.py sets the platform default (sim.set_default_mujoco_gl) before it imports mujoco
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep: a busy CPU no longer doubles CPU time (README)
+# before torch: idle OpenMP threads sleep, not spin (docs/results.md, "Threads")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import argparse
-import dataclasses
-import inspect
 import json
 import math
 import re
-import sys
 import time
-import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -89,76 +85,6 @@ import sim
 
 EVAL_SEED_STRIDE = 1_000_000  # episode i of --seed s: env seed s * stride + i
 Z95 = 1.959963984540054  # standard normal quantile of 0.975
-
-
-# ---------------------------------------------------------------------------------------------
-# Command lines of evaluate.py and train.py: dataclass -> argparse (the help text of each option
-# is the comment after its field), user errors in one line
-# ---------------------------------------------------------------------------------------------
-
-def field_comments(cls: type) -> dict[str, str]:
-    """The `# comment` that follows each field of a dataclass in its source."""
-    comments = {}
-    for line in inspect.getsource(cls).splitlines():
-        m = re.match(r"\s+(\w+)\s*:[^#]*#\s*(.+)$", line)
-        if m:
-            comments[m.group(1)] = m.group(2).strip()
-    return comments
-
-
-def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, shown: object | None = None) -> None:
-    """One --option per field (underscores -> dashes); default None = "not given on the command line".
-    The help shows the value the command uses when the option is not given: `shown`'s (an instance
-    of cls, e.g. train.py's default preset), else the field's default."""
-    hints = typing.get_type_hints(cls)
-    comments = field_comments(cls)
-    for f in dataclasses.fields(cls):
-        flag = "--" + f.name.replace("_", "-")
-        help_ = f"{comments.get(f.name, '')} (default: {getattr(shown, f.name, f.default)!r})"
-        if hints[f.name] is bool:
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None, help=help_)
-        else:
-            parser.add_argument(flag, dest=f.name, type=hints[f.name], default=None, help=help_)
-
-
-def given_args(ns: argparse.Namespace, cls: type) -> dict:
-    """The fields of `cls` that were given on the command line."""
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {k: v for k, v in vars(ns).items() if k in names and v is not None}
-
-
-# User errors of evaluate.py and train.py (a bad option value, a missing or damaged file, CLIP that
-# cannot be loaded, a dead demo worker) end in one line "PROG: error: ..." on stderr and exit status
-# 2, argparse's status for usage errors (argparse's own errors too); --debug shows the traceback.
-USER_ERROR_STATUS = 2
-USER_ERRORS = (ValueError, OSError, RuntimeError)  # RuntimeError: CheckpointError, EncoderUnavailable, demos' workers
-
-
-def one_line(message: object) -> str:
-    """A (possibly multi-line) message on one line, its lines joined by '; '."""
-    return "; ".join(s.strip() for s in str(message).splitlines() if s.strip())
-
-
-def fail(prog: str, message: object) -> typing.NoReturn:
-    """Print 'PROG: error: MESSAGE' (one line) to stderr and exit with USER_ERROR_STATUS. The
-    SystemExit's str() is that line, as SystemExit(message) would print it."""
-    line = f"{prog}: error: {one_line(message)}"
-    print(line, file=sys.stderr, flush=True)
-    exc = SystemExit(line)
-    exc.code = USER_ERROR_STATUS  # the interpreter exits with .code; str(exc) stays the line
-    raise exc
-
-
-class CLIParser(argparse.ArgumentParser):
-    """argparse whose usage errors (unknown option, 'abc' for an int) are one line, and a --debug flag."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.add_argument("--debug", action="store_true", default=False,
-                          help="on an error, show the full traceback instead of one line")
-
-    def error(self, message: str) -> typing.NoReturn:
-        fail(self.prog, f"{message} (see {self.prog} --help)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -207,7 +133,7 @@ def stats(episodes: list[dict]) -> dict:
 # The policy: a checkpoint + text encoder + incremental inference
 # ---------------------------------------------------------------------------------------------
 
-class Policy(hive.HiveformerPolicy):
+class CheckpointPolicy(hive.HiveformerPolicy):
     """model.HiveformerPolicy (incremental inference: reset(instruction), then act(obs) -> (8,)
     per macro-step, the history's tokens cached) + the checkpoint's config and input checks.
 
@@ -237,11 +163,11 @@ class Policy(hive.HiveformerPolicy):
         return self.last["heatmap"].numpy() if "heatmap" in self.last else None
 
 
-def load_policy(checkpoint_dir: str | Path, device: str = "auto") -> Policy:
-    """A Policy from a run (or snapshot) folder written by train.py (what robot.py calls)."""
+def load_policy(checkpoint_dir: str | Path, device: str = "auto") -> CheckpointPolicy:
+    """A CheckpointPolicy from a run (or snapshot) folder written by train.py (what robot.py calls)."""
     dev = hive.choose_device(device)
     net, config = hive.load_run(Path(checkpoint_dir), dev)
-    return Policy(net, config, hive.encoder_from_config(config), dev)
+    return CheckpointPolicy(net, config, hive.encoder_from_config(config), dev)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -341,10 +267,11 @@ def read_instruction_file(path: str | Path, known_tasks: list[str]) -> list[dict
 # Rollouts and videos
 # ---------------------------------------------------------------------------------------------
 
-def rollout(env, policy: Policy, episode: dict, record: bool = False) -> dict:
+def rollout(env, policy: CheckpointPolicy, episode: dict, record: bool = False) -> dict:
     """One episode; returns the record with success, failure, steps, seconds (and frames)."""
     t0 = time.perf_counter()
-    obs, info = env.reset(seed=episode["seed"], options={"variation": episode.get("variation_spec", episode["variation"])})
+    obs, info = env.reset(seed=episode["seed"],
+                          options={"variation": episode.get("variation_spec", episode["variation"])})
     policy.reset(episode["instruction"])
     frames = []
     terminated = truncated = False
@@ -421,7 +348,7 @@ class EnvPool:
             env.close()
 
 
-def run_plan(policy: Policy, envs: EnvPool, plan: list[dict], save_videos: int, video_dir: Path | None,
+def run_plan(policy: CheckpointPolicy, envs: EnvPool, plan: list[dict], save_videos: int, video_dir: Path | None,
              label: str, progress: bool = True) -> tuple[list[dict], list[str]]:
     """Roll out every planned episode; the first `save_videos` of each task become GIFs."""
     results, videos, per_task = [], [], {}
@@ -452,7 +379,7 @@ def summarise(results: list[dict], tasks: list[str]) -> dict:
     return split
 
 
-def evaluate_policy(policy: Policy, config: dict, split: str, episodes: int, seeds: list[int] | int = 0,
+def evaluate_policy(policy: CheckpointPolicy, config: dict, split: str, episodes: int, seeds: list[int] | int = 0,
                     instructions: str = "synthetic", tasks: list[str] | None = None, save_videos: int = 0,
                     video_dir: Path | None = None, progress: bool = True, envs: EnvPool | None = None) -> dict:
     """One split ("seen" / "unseen") of the checkpoint's tasks, over one or more seeds."""
@@ -472,8 +399,9 @@ def evaluate_policy(policy: Policy, config: dict, split: str, episodes: int, see
     return out
 
 
-def evaluate_instruction_file(policy: Policy, config: dict, rows: list[dict], episodes_per_instruction: int,
-                              seeds: list[int], save_videos: int, video_dir: Path | None, progress: bool = True) -> dict:
+def evaluate_instruction_file(policy: CheckpointPolicy, config: dict, rows: list[dict], episodes_per_instruction: int,
+                              seeds: list[int], save_videos: int, video_dir: Path | None,
+                              progress: bool = True) -> dict:
     """FILE.jsonl mode: each instruction on `episodes_per_instruction` episodes of its variation."""
     check_episodes("--episodes-per-instruction", episodes_per_instruction)
     envs = EnvPool(config)
@@ -492,9 +420,11 @@ def evaluate_instruction_file(policy: Policy, config: dict, rows: list[dict], ep
     finally:
         envs.close()
     out = summarise(results, sorted({r["task"] for r in rows}))
-    seen_specs = {t: [sim.variation_spec(t, v) for v in config["variations"].get(t, [])] for t in config["trained_tasks"]}
+    seen_specs = {t: [sim.variation_spec(t, v) for v in config["variations"].get(t, [])]
+                  for t in config["trained_tasks"]}
     out["instructions"] = [{"line": row["line"], "task": row["task"], "variation": row["variation"],
-                            "instruction": row["instruction"], "seen": row["variation"] in seen_specs.get(row["task"], []),
+                            "instruction": row["instruction"],
+                            "seen": row["variation"] in seen_specs.get(row["task"], []),
                             **stats([r for r in results if r["line"] == row["line"]])} for row in rows]
     out["videos"] = videos
     return out
@@ -577,7 +507,8 @@ def learning_curve(run_dir: str | Path) -> str:
     logs = [r for r in records if "loss" in r]
     evals = [r for r in records if "eval" in r]
     splits = sorted({s for r in evals for s in r["eval"]})
-    lines = ["| iteration | wall clock | position error (train) | loss | " + " | ".join(f"{s} % (95% CI, n)" for s in splits) + " |",
+    lines = ["| iteration | wall clock | position error (train) | loss | "
+             + " | ".join(f"{s} % (95% CI, n)" for s in splits) + " |",
              "| --- | --- | --- | --- |" + " --- |" * len(splits)]
     for r in evals:
         near = min(logs, key=lambda x: abs(x["iteration"] - r["iteration"])) if logs else {}
@@ -585,9 +516,11 @@ def learning_curve(run_dir: str | Path) -> str:
         cells = []
         for s in splits:
             e = r["eval"].get(s)
-            cells.append("-" if e is None else f"{pct(e['success_rate'])} ({pct(e['ci95'][0])}-{pct(e['ci95'][1])}, {e['n_episodes']})")
+            cells.append("-" if e is None else (f"{pct(e['success_rate'])} "
+                                                f"({pct(e['ci95'][0])}-{pct(e['ci95'][1])}, {e['n_episodes']})"))
         lines.append(f"| {r['iteration']} | {'-' if wall is None else f'{wall / 60:.1f} min'} | "
-                     f"{1000 * near.get('position_error_m', float('nan')):.1f} mm | {near.get('loss', float('nan')):.4f} | "
+                     f"{1000 * near.get('position_error_m', float('nan')):.1f} mm | "
+                     f"{near.get('loss', float('nan')):.4f} | "
                      + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -704,7 +637,9 @@ class EvalConfig:
     device: str = "auto"  # auto | cpu | cuda | mps
     progress: bool = True  # show a progress bar
     curve: str = ""  # instead: print the learning curve of this run folder (its metrics.jsonl) and exit
-    report: str = ""  # instead: regenerate the tables of the results document from this registry (docs/runs.json) and exit
+    # instead: regenerate the tables of the results document from this registry (docs/runs.json) and
+    # exit
+    report: str = ""
 
 
 def check_episodes(flag: str, n: int) -> None:
@@ -785,13 +720,10 @@ def evaluate(cfg: EvalConfig) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    """The command line. User errors (USER_ERRORS: a bad option value, a missing or damaged
+    """The command line. User errors (sim.USER_ERRORS: a bad option value, a missing or damaged
     checkpoint or instruction file) end in one 'evaluate.py: error: ...' line on stderr and exit
     status 2, like train.py; --debug shows the traceback instead."""
-    parser = CLIParser(prog="evaluate.py", description=__doc__.split("\n\n")[0])
-    add_dataclass_args(parser, EvalConfig)
-    args = parser.parse_args(argv)
-    cfg = dataclasses.replace(EvalConfig(), **given_args(args, EvalConfig))
+    cfg, debug = sim.parse_cli(EvalConfig, argv, "evaluate.py", __doc__.split("\n\n")[0])
     hive.keep_freed_memory()  # reuse freed blocks instead of re-faulting them from the kernel (model.py)
     try:
         if cfg.curve:
@@ -801,10 +733,10 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"tables written to {update_report(cfg.report)}")
             return {}
         results = evaluate(cfg)
-    except USER_ERRORS as e:
-        if args.debug:
+    except sim.USER_ERRORS as e:
+        if debug:
             raise
-        fail("evaluate.py", e)
+        sim.fail("evaluate.py", e)
     print(markdown_table(results))
     print(f"results written to {cfg.out}")
     return results

@@ -5,9 +5,9 @@ ablation of Tables 1, 2, 3 and 7 as a named preset of `ModelConfig`:
 
     feature encoding   Eq. (1) instruction tokens, Eq. (2) UNet encoder + pooled point cloud,
                        Eq. (3) visual tokens with camera / step / patch / type embeddings
-    transformer        Eq. (4)-(6): cross-attention of the current step's tokens to
-                       [instruction; history], self-attention across the K views, FFN
-    action prediction  Eq. (7): heatmap over all K*H*W points -> expected point + offset;
+    transformer        Eq. (4)-(6), `HistoryTransformer`: cross-attention of the current step's
+                       tokens to [instruction; history], self-attention across the K views, FFN
+    action prediction  Eq. (7), `ActionHeads`: heatmap over all K*H*W points -> expected point + offset;
                        a CNN for the rotation quaternion and the gripper state
     training           Eq. (8) loss (`compute_loss`), current-observation masking (Sec. 4.4)
     inference          `Hiveformer.new_cache` / `Hiveformer.step`: one observation per call,
@@ -103,30 +103,34 @@ Deviations from the authors' released code (the CoRL 2022 release):
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
 import logging
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Annotated, Any, Iterator, Sequence
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads OpenMP: idle threads sleep (README)
+# before torch: idle OpenMP threads sleep, not spin (docs/results.md, "Threads")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+import tyro
 from safetensors import SafetensorError
 from safetensors.torch import load_file as load_safetensors
 
+import sim
+
 log = logging.getLogger("hiveformer.model")
 
-CAMERAS = ("left_shoulder", "right_shoulder", "wrist")  # = sim.CAMERAS, the order batches use
+CAMERAS = sim.CAMERAS  # left_shoulder, right_shoulder, wrist: the order batches use
 CLIP_NAME = "openai/clip-vit-base-patch32"  # the paper's language encoder (text tower, 512-d)
 CLIP_PAD_TO = 53  # the authors padded every CLIP instruction to 53 tokens
 PATCH = 16  # the UNet encoder downsamples by 2^4: one token per 16x16 pixels
@@ -154,7 +158,8 @@ class ModelConfig:
     instruction_format: str = "seq"  # 'seq' all word tokens, or 'avg' one averaged token (Table 7)
     type_embed_instr: bool = True  # add E_T^x, Eq. (1) (Table 7; cross-attention: to the context tokens, docstring)
     type_embed_visual: bool = True  # add E_T^v, Eq. (3) (Table 7; cross-attention: to the context tokens)
-    instr_position_embed: bool = False  # add a learned embedding of each word's position to x^_l (authors' code; not in the paper)
+    # add a learned embedding of each word's position to x^_l (authors' code; not in the paper)
+    instr_position_embed: bool = False
     # multimodal transformer, Eq. (4)-(6)
     attention: str = "cross"  # 'cross' CA + SA over views (R8), 'self' one SA over all (R2-R7), 'none' (R1)
     history: bool = True  # attend to the tokens of past steps (Tables 1 and 3)
@@ -166,16 +171,19 @@ class ModelConfig:
     # action prediction, Eq. (7)
     fusion: str = "early"  # rotation head: 'early' = K views concatenated; 'late' = per view, averaged (R1)
     heatmap_temperature: float = 0.1  # B = softmax(logits / temperature) over all K*H*W points
-    grounding_logits: bool = False  # add <W_s s_hw, W_u mean(G^_t)> to each pixel's logit, s = full-res CNN features (not in the paper)
+    # add <W_s s_hw, W_u mean(G^_t)> to each pixel's logit, s = full-res CNN features (not in the paper)
+    grounding_logits: bool = False
     # training, Sec. 4.4 and Eq. (8)
     mask_obs_prob: float = 0.1  # probability to mask each patch (or step) of an observation, steps >= 1 (Sec. 4.4)
-    mask_obs: str = "patch"  # 'patch': each patch independently, in every path (Sec. 4.4); 'step': whole steps' F^ (authors' code)
+    # 'patch': each patch independently, in every path (Sec. 4.4); 'step': whole steps' F^ (authors' code)
+    mask_obs: str = "patch"
     loss_position: float = 3.0  # weight of the position MSE
     loss_rotation: float = 4.0  # weight of the sign-invariant quaternion MSE
     loss_gripper: float = 1.0  # weight of the gripper term
     loss_task: float = 1.0  # weight of the task-id cross-entropy
     gripper_loss: str = "mse"  # 'mse' on the sigmoid (authors' code) or 'bce'
-    loss_heatmap: float = 0.0  # weight of a cross-entropy between B_t and a Gaussian around the target in 3D (not in the paper: 0)
+    # weight of a cross-entropy between B_t and a Gaussian around the target in 3D (not in the paper: 0)
+    loss_heatmap: float = 0.0
     heatmap_sigma: float = 0.02  # std (m) of that Gaussian over the points P_t
 
     def __post_init__(self):
@@ -195,6 +203,9 @@ class ModelConfig:
         missing = [c for c in self.cameras if c not in self.batch_cameras]
         if missing or not self.cameras:
             raise ValueError(f"ModelConfig.cameras={self.cameras}: not among batch_cameras={self.batch_cameras}")
+        for name in ("text_dim", "n_tasks", "max_steps", "dim", "cnn_dim", "heads", "ffn_dim"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig.{name}={getattr(self, name)}: expected a positive integer")
         if self.dim % self.heads:
             raise ValueError(f"ModelConfig.dim={self.dim} is not divisible by heads={self.heads}")
         if self.attention == "cross" and not (self.use_instruction or self.attend_current):
@@ -325,7 +336,8 @@ def prepare_observations(rgb, pcd, gripper_pose, intrinsics, extrinsics) -> dict
 # ("All environment variables are read at import time", huggingface_hub documentation, Environment
 # variables), and retries a silent hub with back-off for minutes. So the deadline is enforced here: the
 # download runs in a daemon thread watched by the caller (`_download_clip`).
-CLIP_TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json", "special_tokens_map.json")
+CLIP_TOKENIZER_FILES = ("tokenizer.json", "vocab.json", "merges.txt", "tokenizer_config.json",
+                        "special_tokens_map.json")
 CLIP_WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")  # the first one the hub has is downloaded
 CLIP_DOWNLOAD_LIMIT_S = 1800.0  # longest CLIP download (~600 MB) even when it never stalls
 _ENV_TRUE = ("1", "ON", "YES", "TRUE")  # huggingface_hub's spellings of a true environment variable
@@ -359,7 +371,8 @@ def _offline_setting(library: bool = True) -> str | None:
         except ImportError:
             return None
         if getattr(constants, "HF_HUB_OFFLINE", False):
-            return "huggingface_hub.constants.HF_HUB_OFFLINE: HF_HUB_OFFLINE or TRANSFORMERS_OFFLINE was set when it was imported"
+            return ("huggingface_hub.constants.HF_HUB_OFFLINE: HF_HUB_OFFLINE or TRANSFORMERS_OFFLINE was set when it "
+                    "was imported")
     return None
 
 
@@ -606,7 +619,8 @@ class TextEncoder:
 
     def _load_onehot(self, vocabulary):
         if not vocabulary:
-            raise ValueError("TextEncoder('onehot') needs vocabulary= (known instructions, list or dict text->variation id)")
+            raise ValueError("TextEncoder('onehot') needs vocabulary= (known instructions, list or dict "
+                             "text->variation id)")
         if isinstance(vocabulary, dict):
             self.vocabulary = {" ".join(k.split()): int(v) for k, v in vocabulary.items()}
         else:
@@ -625,7 +639,8 @@ class TextEncoder:
 
     @classmethod
     def from_state(cls, d: dict[str, Any], **kw) -> "TextEncoder":
-        path = d.get("source") if d["name"] == "minilm" or (d["name"] == "clip" and os.path.isdir(d.get("source", ""))) else None
+        path = (d.get("source") if d["name"] == "minilm" or (d["name"] == "clip" and os.path.isdir(d.get("source", "")))
+                else None)
         return cls(d["name"], path=path, vocabulary=d.get("vocabulary"), pad_to=d.get("pad_to"), **kw)
 
     @torch.no_grad()
@@ -772,7 +787,8 @@ def attend_history(attn: Attention, x: torch.Tensor, instr: torch.Tensor | None,
             k.append(ok[s]), v.append(ov[s]), m.append(ones)
         # (B,1,1,M_t) key mask, only when something must be hidden (the unmasked kernel is faster)
         mask = torch.cat(m, 1)[:, None, None, :] if (hide_instr or (hide_past and n_past)) else None
-        ys.append(F.scaled_dot_product_attention(q[:, s], torch.cat(k, 2), torch.cat(v, 2), attn_mask=mask))  # (B,h,N,d_h)
+        # (B,h,N,d_h)
+        ys.append(F.scaled_dot_product_attention(q[:, s], torch.cat(k, 2), torch.cat(v, 2), attn_mask=mask))
     y = torch.stack(ys, 1).permute(0, 1, 3, 2, 4).reshape(B, S, N, d)  # (B,S,h,N,d_h) -> (B,S,N,d)
     return attn.out(y)
 
@@ -796,7 +812,8 @@ class CrossLayer(nn.Module):
 
     def forward(self, x, instr, instr_mask, past, past_mask, own, first_step=0):
         B, S, N, d = x.shape
-        x = self.ln1(x + self.drop(attend_history(self.ca, x, instr, instr_mask, past, past_mask, own, first_step)))  # Eq. (5): G~_t = CA(G_t, C_t)
+        # Eq. (5): G~_t = CA(G_t, C_t)
+        x = self.ln1(x + self.drop(attend_history(self.ca, x, instr, instr_mask, past, past_mask, own, first_step)))
         y = x.reshape(B * S, N, d)  # (B*S, N, d): the K views of one step attend to each other
         y = self.ln2(y + self.drop(self.sa(y, y)))  # SA(G~_t) = Attn(G~_t, G~_t, G~_t)
         return self.ln3(y + self.drop(self.ffn(y))).view(B, S, N, d)  # Eq. (6): G^_t = LN(W_2 GeLU(W_1 SA(G~_t)))
@@ -827,75 +844,119 @@ class InferenceCache:
     instr_mask: torch.Tensor | None  # (B,L)
     task_logits: torch.Tensor | None  # (B,n_tasks) from the instruction (None without instruction)
     past: list[torch.Tensor | None] = field(default_factory=list)  # per layer (B,t,N,d) context tokens of past steps
-    instr_layers: list[torch.Tensor] = field(default_factory=list)  # self mode: per layer instruction states
+    instr_layers: list[torch.Tensor | None] = field(default_factory=list)  # self mode: per layer instruction states
     t: int = 0  # index of the next step
 
 
-# ----------------------------------------------------------------------------- the model
-class Hiveformer(nn.Module):
-    """The network of the paper's Fig. 2, one configuration of `ModelConfig` (presets R1-R7, Table 7).
+# ----------------------------------------------------------------------------- the transformer, Eq. (4)-(6)
+class HistoryTransformer(nn.Module):
+    """Eq. (4)-(6): the visual tokens G_t of each step attend to the instruction and to the history.
 
-    Shapes: B episodes, T steps, K cameras, H x W pixels, L instruction tokens, N = K * H/16 * W/16
-    visual tokens per step (patch tokens; channel tokens: N = K * (d_v + 3)), d model width (d_v: CNN
-    width, D_text: text-encoder width). Data flow of `forward` (whole episodes, teacher forcing):
-
-        instr (B,L,D_text), instr_mask (B,L)
-          -> Eq. (1) `embed_instruction`: x^ = LN(W_x x~) (+ E_T^x)                  (B,L,d)
-        rgb, pcd (B,T,K,3,H,W), gripper_map (B,T,K,1,H,W)    (model.prepare_observations)
-          -> Eq. (2) `encode_views`: F = [UNet([I; A]); MeanPool(P)] per view, real steps only
-                                                             (n pairs, N, d_v + 3), n <= B*T
-          -> Eq. (3) `embed_tokens`: g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} (+ E_T^v)  (B,T,N,d)
-          -> Eq. (4)-(6) `_contextualise`, cfg.layers times: cross-attention of the step's tokens
-             to C_t = [x^; g of steps < t; own step] (Eq. 5), self-attention across the step's N
-             tokens, FFN (Eq. 6), each a post-LN residual (`CrossLayer`). Table 1's 'self' rows:
-             one self-attention over [x^; history; step], then the FFN; R1: no transformer (B,T,N,d)
-          -> Eq. (7) `predict`, per real step: H_t = [G^_t; F^_t]; the position heatmap B_t over all
-             K*H*W points (`decoder` + UNet skips), p = sum B_t P_t + offset E_O (mixed by the task
-             probabilities of W_m mean(x~)); rotation quaternion (xyzw) and gripper from `rot_head`
-        -> {"position" (B,T,3), "rotation" (B,T,4), "gripper" (B,T), "heatmap" (B,T,K,H,W),
-            "task_logits" (B,N_tau), ...}; compute_loss is Eq. (8).
-
-    `new_cache` / `step` run the same computation one observation at a time (rollouts), the
-    history's context tokens kept in an InferenceCache; `from_run` loads a trained checkpoint."""
-
-    @classmethod
-    def from_run(cls, folder: str | Path, device: torch.device | str = "cpu") -> "Hiveformer":
-        """The trained network of a run or snapshot folder written by train.py, in eval mode
-        (`load_run` also returns its config.json)."""
-        return load_run(folder, device)[0]
+    cfg.attention picks Table 1's form, the one dispatch of both entry points (`_attend`):
+      'cross' (R8, the full model): cfg.layers `CrossLayer`s, each a cross-attention of G_t to
+          C_t = [LN_c(x^ + E_T^x); LN_c(g + E_T^v) of steps < t; own step] (Eq. 5, built by `context`;
+          the same context, the input embeddings, for every layer), self-attention across the step's
+          N tokens, FFN (Eq. 6);
+      'self' (R2-R7): cfg.layers `SelfLayer`s, one self-attention over [x^; history; step] then the
+          FFN, the instruction and the history refreshed by every layer;
+      'none' (R1): no transformer, the mean instruction token added to every visual token.
+    `forward` runs whole episodes (teacher forcing), `step` one new step of B rollouts against the
+    history kept in an InferenceCache: the same function (tests: to 1e-5)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        d, K, N = cfg.dim, len(cfg.cameras), cfg.tokens_per_view
-        self.cam_index = [cfg.batch_cameras.index(c) for c in cfg.cameras]
-        # Only the parameters a configuration uses are built (DDP needs a gradient for every parameter).
-        if cfg.use_instruction:  # Eq. (1): x^_l = LN(W_x x~_l) + E_T^x; the LN has a gain, no shift (E_T^x is it)
-            self.instr_proj, self.instr_norm = nn.Linear(cfg.text_dim, d), nn.LayerNorm(d, bias=False)
-            if cfg.instr_position_embed:
-                self.instr_pos = nn.Embedding(max(CLIP_PAD_TO, 77), d)  # E_P^l (CLIP's context is 77 tokens)
-        # Eq. (2): F = [CNN([I; A]); MeanPool(P)]
-        self.encoder = UNetEncoder(3 + cfg.use_gripper_map, cfg.cnn_dim, cfg.unet_depth)
-        # Eq. (3): g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} + E_T^v
-        f_in = cfg.feat_dim if cfg.tokens == "patch" else cfg.grid ** 2  # a patch's channels, or a channel's pixels
-        self.visual_proj, self.visual_norm = nn.Linear(f_in, d), nn.LayerNorm(d)
-        self.cam_embed = nn.Embedding(K, d)  # E_C^k
-        self.step_embed = nn.Embedding(cfg.max_steps, d)  # E_S^t
-        self.loc_embed = nn.Embedding(N, d)  # E_L^{h,w} (or E_L^c for channel tokens)
-        if cfg.type_embed_instr or cfg.type_embed_visual:
-            self.type_embed = nn.Embedding(2, d)  # E_T^x (row 0), E_T^v (row 1)
         if cfg.attention == "cross":  # the context tokens [x^ + E_T^x; g + E_T^v] of Eq. (5) share one LayerNorm
-            self.ctx_norm = nn.LayerNorm(d)
-        # Eq. (4)-(6)
+            self.ctx_norm = nn.LayerNorm(cfg.dim)
         Layer = {"cross": CrossLayer, "self": SelfLayer, "none": None}[cfg.attention]
         self.layers = nn.ModuleList(Layer(cfg) for _ in range(cfg.layers)) if Layer else nn.ModuleList()
-        # action prediction: H_t = [G^_t; F^_t] has c_h channels on the H/16 x W/16 grid
+
+    def context(self, tokens: torch.Tensor, kind: int, type_embed: torch.Tensor | None) -> torch.Tensor:
+        """Cross-attention context tokens (keys/values of Eq. 5): LN_c(x^ + E_T^x) for the instruction
+        (kind 0), LN_c(g + E_T^v) for visual tokens (kind 1); the queries are g without E_T (authors' code).
+        Words and patches share LN_c, so E_T^x is the only way a context token can say it is a word
+        (module docstring, "Type embeddings"). tokens (..., d); type_embed (2,d) the table E_T of
+        `Hiveformer.type_embed` (row 0 E_T^x, row 1 E_T^v; None without type embeddings) -> (..., d)."""
+        on = self.cfg.type_embed_instr if kind == 0 else self.cfg.type_embed_visual
+        return self.ctx_norm(tokens + type_embed[kind] if on else tokens)
+
+    def instruction_states(self, x_instr: torch.Tensor | None,
+                           instr_mask: torch.Tensor | None) -> Iterator[torch.Tensor | None]:
+        """'self': the instruction tokens (B,L,d) entering each layer: x^, then each layer's output but
+        the last's (they attend to the instruction only). A generator: in a forward pass each layer's
+        instruction update runs after that layer's visual tokens (the dropout draws' order)."""
+        h = x_instr
+        for i, layer in enumerate(self.layers):
+            yield h
+            if h is not None and i < len(self.layers) - 1:
+                h = layer.forward_instr(h, instr_mask)  # (B,L,d)
+
+    def forward(self, g: torch.Tensor, x_instr: torch.Tensor | None, instr_mask: torch.Tensor | None,
+                step_mask: torch.Tensor, type_embed: torch.Tensor | None) -> torch.Tensor:
+        """Whole episodes at once: g (B,T,N,d) visual tokens of steps 0..T-1 (a step's masked patches,
+        in training, are masked as history too), x_instr (B,L,d) x^ with instr_mask (B,L) (None without
+        instruction), step_mask (B,T) True = real step, type_embed as in `context` -> G^ (B,T,N,d)."""
+        return self._attend(g, x_instr, instr_mask, step_mask, type_embed, None)
+
+    def step(self, g: torch.Tensor, cache: InferenceCache, type_embed: torch.Tensor | None) -> torch.Tensor:
+        """One new step of B rollouts: g (B,1,N,d) tokens of step cache.t, the history and the
+        instruction from the cache -> G^ (B,1,N,d); appends the step's history tokens, advances cache.t."""
+        x = self._attend(g, cache.instr, cache.instr_mask, None, type_embed, cache)
+        cache.t += 1
+        return x
+
+    def _attend(self, g, x_instr, instr_mask, step_mask, type_embed, cache: InferenceCache | None) -> torch.Tensor:
+        """The none/cross/self dispatch of Eq. (4)-(6) for both entry points. cache None: g holds whole
+        episodes and a step's history is its episode's earlier steps (attend_history keeps it causal);
+        else g is step cache.t and its history the cached tokens, to which this step's are appended."""
+        cfg, t0 = self.cfg, 0 if cache is None else cache.t
+
+        def history(i: int, own: torch.Tensor) -> torch.Tensor | None:  # the history tokens of layer i
+            if not cfg.history:
+                return None
+            return own if cache is None else cache.past[i]  # whole episodes: their own tokens, seen causally
+
+        if cfg.attention == "none":  # R1: no transformer; instruction added to every token
+            return g if x_instr is None else g + _masked_mean(x_instr, instr_mask)[:, None, None]
+        if cfg.attention == "cross":  # context = input embeddings, for every layer (authors' choice)
+            ctx = self.context(g, 1, type_embed)  # Eq. (5) context C_t, visual: LN_c(g + E_T^v) (B,S,N,d)
+            c_instr = None if x_instr is None else self.context(x_instr, 0, type_embed)  # LN_c(x^ + E_T^x): (B,L,d)
+            x, new = g, [ctx]
+            for layer in self.layers:
+                x = layer(x, c_instr, instr_mask, history(0, ctx), step_mask, ctx if cfg.attend_current else None, t0)
+        else:  # 'self': instruction, history and current are all refreshed per layer
+            states = self.instruction_states(x_instr, instr_mask) if cache is None else cache.instr_layers
+            x, new = g, []
+            for i, (layer, h_i) in enumerate(zip(self.layers, states)):
+                new.append(x)  # layer i's input: the history of layer i at later steps
+                x = layer(x, h_i, instr_mask, history(i, x), step_mask, t0)
+        if cache is not None and cfg.history:
+            for i, c in enumerate(new):
+                cache.past[i] = c if cache.past[i] is None else torch.cat([cache.past[i], c], 1)  # (B,t+1,N,d)
+        return x  # (B,S,N,d)
+
+
+# ----------------------------------------------------------------------------- action prediction, Eq. (7)
+class ActionHeads(nn.Module):
+    """Eq. (7) and appendix A, per (episode, step) pair: H_t = [G^_t; F^_t] on the H/16 x W/16 grid
+    (channel tokens: `unproject`ed back to maps first); the position heatmap B_t over all K*H*W points
+    (`decoder` with the UNet skips, plus the optional `ground_pix` / `ground_tok` grounding logits),
+    p = sum B_t P_t + p^o with the offset p^o = sum_m Pr(m) E_O(m, t) (`offset`); the rotation
+    quaternion (xyzw) and the gripper from `rot_head`. `task_head` is W_m: Pr(m) = Softmax(W_m mean_l x~_l)
+    (`Hiveformer.embed_instruction` applies it), or from mean-pooled H_t without instruction."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d, K = cfg.dim, len(cfg.cameras)
+        # H_t = [G^_t; F^_t] has c_h channels on the H/16 x W/16 grid
         if cfg.tokens == "channel":
             self.unproject = nn.Linear(d, cfg.grid ** 2)  # each channel token back to an H^v x W^v map
         c_h = (d if cfg.tokens == "patch" else cfg.feat_dim) + cfg.cnn_dim
         self.decoder = UNetDecoder(c_h, cfg.cnn_dim, cfg.unet_depth)  # Eq. (7) attention map B_t^k
         if cfg.grounding_logits:  # a bilinear pixel-instruction term: pixel features x the step's pooled tokens
-            self.ground_pix, self.ground_tok = nn.Conv2d(cfg.cnn_dim, cfg.cnn_dim, 1, bias=False), nn.Linear(d, cfg.cnn_dim)
+            self.ground_pix = nn.Conv2d(cfg.cnn_dim, cfg.cnn_dim, 1, bias=False)  # W_s
+            self.ground_tok = nn.Linear(d, cfg.cnn_dim)  # W_u
         c_rot = c_h * (K if cfg.fusion == "early" else 1)
         self.rot_head = nn.Sequential(  # appendix A: two stride-2 convs, average pool, MLP -> 5
             conv_block(c_rot, 64, 3, 2), conv_block(64, 64, 3, 2), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
@@ -906,80 +967,7 @@ class Hiveformer(nn.Module):
         for p in (self.task_head.weight, self.task_head.bias, self.offset.weight):  # zero init (authors)
             nn.init.zeros_(p)
 
-    # -- Eq. (1)
-    def embed_instruction(self, instr: torch.Tensor, instr_mask: torch.Tensor):
-        """x~ (B,L,D_text) -> x^ (B,L',d), mask (B,L'), task logits (B,n_tasks)."""
-        if instr.shape[-1] != self.cfg.text_dim:
-            raise ValueError(f"instr has {instr.shape[-1]} features, ModelConfig.text_dim={self.cfg.text_dim}")
-        if not bool(instr_mask.any(1).all()):
-            raise ValueError("instr_mask: every instruction needs at least one real token")
-        w = instr_mask.float()[..., None]  # (B,L,1)
-        mean = (instr * w).sum(1) / w.sum(1)  # (B,D_text): (1/n) sum_l x~_l over real tokens
-        task_logits = self.task_head(mean)  # W_m mean_l x~_l, Eq. (7)
-        if self.cfg.instruction_format == "avg":  # Table 7: the instruction as one averaged token
-            instr, instr_mask = mean[:, None], instr_mask[:, :1] | True  # (B,1,D_text), (B,1)
-        x = self.instr_norm(self.instr_proj(instr))  # LN(W_x x~_l), (B,L,d)
-        if self.cfg.instr_position_embed:
-            if x.shape[1] > self.instr_pos.num_embeddings:
-                raise ValueError(f"instruction of {x.shape[1]} tokens > {self.instr_pos.num_embeddings} position embeddings")
-            x = x + self.instr_pos.weight[: x.shape[1]]  # + E_P^l, the word position (authors' code)
-        if self.cfg.type_embed_instr and self.cfg.attention != "cross":
-            x = x + self.type_embed.weight[0]  # Eq. (1): + E_T^x (cross-attention: in `context` instead)
-        return x, instr_mask, task_logits
-
-    # -- Eq. (2)
-    def encode_views(self, rgb: torch.Tensor, pcd: torch.Tensor, gmap: torch.Tensor, keep: torch.Tensor | None = None):
-        """One step's K views of n (episode, step) pairs: rgb/pcd (n,K,3,H,W), gmap (n,K,1,H,W) ->
-        F^ (n*K,d_v,H/16,W/16), skips, token features f (n,N_step,f_in).
-        keep: observation masking (Sec. 4.4), None = none. mask_obs 'patch': (n,K,H/16,W/16) bool, False =
-        masked patch: its RGB and gripper-map pixels are zeroed before the CNN (so F^, the skips and both
-        heads never read them) and its feature f = [F^; MeanPool(P)] is zeroed. 'step': (n,) bool, False =
-        the step's F^ is zeroed in every view (tokens and H_t); skips and MeanPool(P) stay (authors' code)."""
-        cfg, (n, K) = self.cfg, rgb.shape[:2]
-        patch_keep = None
-        if keep is not None and cfg.mask_obs == "patch":
-            patch_keep = keep.flatten(0, 1)[:, None].to(rgb.dtype)  # (n*K, 1, H/16, W/16)
-            pix = keep.repeat_interleave(cfg.patch, -2).repeat_interleave(cfg.patch, -1)[:, :, None]  # (n,K,1,H,W)
-            rgb, gmap = rgb * pix, gmap * pix
-        x = torch.cat([rgb, gmap], 2) if cfg.use_gripper_map else rgb  # (n,K,3+1,H,W) [I; A]
-        x = x.flatten(0, 1).contiguous(memory_format=torch.channels_last)  # (n*K,4,H,W)
-        fhat, skips = self.encoder(x)  # CNN([I; A]): (n*K, d_v, H/16, W/16)
-        if patch_keep is not None:
-            fhat = fhat * patch_keep  # Sec. 4.4: the masked patches' features are zero
-        elif keep is not None:  # 'step': whole steps, all K views
-            fhat = fhat * keep.to(fhat.dtype).repeat_interleave(K)[:, None, None, None]
-        f = fhat
-        if cfg.use_pcd:
-            pooled = F.avg_pool2d(pcd.flatten(0, 1), cfg.patch)  # MeanPool(P): (n*K, 3, H/16, W/16)
-            if patch_keep is not None:
-                pooled = pooled * patch_keep
-            f = torch.cat([fhat, pooled.to(memory_format=torch.channels_last)], 1)  # Eq. (2): F (n*K, d_v+3, H/16, W/16)
-        if cfg.tokens == "patch":
-            f = f.permute(0, 2, 3, 1).reshape(n, K * cfg.grid ** 2, cfg.feat_dim)  # (n, K*H^v*W^v, d_v+3)
-        else:
-            f = f.reshape(n, K * cfg.feat_dim, cfg.grid ** 2)  # (n, K*(d_v+3), H^v*W^v) channel tokens
-        return fhat, skips, f
-
-    # -- Eq. (3)
-    def embed_tokens(self, f: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        """f (B,S,N_step,f_in) token features at step ids `steps` (S,) -> g (B,S,N_step,d)."""
-        K, N = len(self.cfg.cameras), self.cfg.tokens_per_view
-        pos = (self.cam_embed.weight[:, None] + self.loc_embed.weight[None]).reshape(K * N, -1)  # E_C^k + E_L^{h,w}: (K*N, d)
-        g = self.visual_norm(self.visual_proj(f)) + pos + self.step_embed(steps)[:, None]  # LN(W_f f) + E_C + E_L + E_S
-        if self.cfg.type_embed_visual and self.cfg.attention != "cross":
-            g = g + self.type_embed.weight[1]  # Eq. (3): + E_T^v (cross-attention: in `context` instead)
-        return g
-
-    def context(self, tokens: torch.Tensor, kind: int) -> torch.Tensor:
-        """Cross-attention context tokens (keys/values of Eq. 5): LN_c(x^ + E_T^x) for the instruction
-        (kind 0), LN_c(g + E_T^v) for visual tokens (kind 1); the queries are g without E_T (authors' code).
-        Words and patches share LN_c, so E_T^x is the only way a context token can say it is a word
-        (module docstring, "Type embeddings"). tokens (..., d) -> (..., d)."""
-        on = self.cfg.type_embed_instr if kind == 0 else self.cfg.type_embed_visual
-        return self.ctx_norm(tokens + self.type_embed.weight[kind] if on else tokens)
-
-    # -- action heads, Eq. (7)
-    def predict(self, ghat, fhat, skips, pcd, steps, task_probs):
+    def forward(self, ghat, fhat, skips, pcd, steps, task_probs) -> dict[str, torch.Tensor | None]:
         """ghat (n,N_step,d), fhat (n*K,d_v,h,w), pcd (n,K,3,H,W), steps (n,), task_probs (n,N_tau) or None."""
         cfg, (n, K, _, H, W) = self.cfg, pcd.shape
         g = cfg.grid
@@ -1013,6 +1001,139 @@ class Hiveformer(nn.Module):
                 "rotation": F.normalize(r[:, :4], dim=-1), "gripper": torch.sigmoid(r[:, 4]),
                 "gripper_logit": r[:, 4], "heatmap": heat, "task_logits_step": task_logits}
 
+
+# ----------------------------------------------------------------------------- the model
+class Hiveformer(nn.Module):
+    """The network of the paper's Fig. 2, one configuration of `ModelConfig` (presets R1-R7, Table 7):
+    the feature encoding of Eq. (1)-(3) here, then two modules, `transformer` (HistoryTransformer,
+    Eq. 4-6) and `heads` (ActionHeads, Eq. 7).
+
+    Shapes: B episodes, T steps, K cameras, H x W pixels, L instruction tokens, N = K * H/16 * W/16
+    visual tokens per step (patch tokens; channel tokens: N = K * (d_v + 3)), d model width (d_v: CNN
+    width, D_text: text-encoder width). Data flow of `forward` (whole episodes, teacher forcing):
+
+        instr (B,L,D_text), instr_mask (B,L)
+          -> Eq. (1) `embed_instruction`: x^ = LN(W_x x~) (+ E_T^x)                  (B,L,d)
+        rgb, pcd (B,T,K,3,H,W), gripper_map (B,T,K,1,H,W)    (model.prepare_observations)
+          -> Eq. (2) `encode_views`: F = [UNet([I; A]); MeanPool(P)] per view, real steps only
+                                                             (n pairs, N, d_v + 3), n <= B*T
+          -> Eq. (3) `embed_tokens`: g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} (+ E_T^v)  (B,T,N,d)
+          -> Eq. (4)-(6) `transformer` (HistoryTransformer), cfg.layers times: cross-attention of the
+             step's tokens to C_t = [x^; g of steps < t; own step] (Eq. 5), self-attention across the
+             step's N tokens, FFN (Eq. 6), each a post-LN residual (`CrossLayer`). Table 1's 'self'
+             rows: one self-attention over [x^; history; step], then the FFN; R1: no transformer
+                                                                                      (B,T,N,d)
+          -> Eq. (7) `heads` (ActionHeads), per real step: H_t = [G^_t; F^_t]; the position heatmap
+             B_t over all K*H*W points (`heads.decoder` + UNet skips), p = sum B_t P_t + offset E_O
+             (mixed by the task probabilities of W_m mean(x~)); rotation quaternion (xyzw) and
+             gripper from `heads.rot_head`
+        -> {"position" (B,T,3), "rotation" (B,T,4), "gripper" (B,T), "heatmap" (B,T,K,H,W),
+            "task_logits" (B,N_tau), ...}; compute_loss is Eq. (8).
+
+    `new_cache` / `step` run the same computation one observation at a time (rollouts), the
+    history's context tokens kept in an InferenceCache (`transformer.step` reads and extends it);
+    `from_run` loads a trained checkpoint."""
+
+    @classmethod
+    def from_run(cls, folder: str | Path, device: torch.device | str = "cpu") -> "Hiveformer":
+        """The trained network of a run or snapshot folder written by train.py, in eval mode
+        (`load_run` also returns its config.json)."""
+        return load_run(folder, device)[0]
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        d, K, N = cfg.dim, len(cfg.cameras), cfg.tokens_per_view
+        self.cam_index = [cfg.batch_cameras.index(c) for c in cfg.cameras]
+        # Only the parameters a configuration uses are built (DDP needs a gradient for every parameter).
+        if cfg.use_instruction:  # Eq. (1): x^_l = LN(W_x x~_l) + E_T^x; the LN has a gain, no shift (E_T^x is it)
+            self.instr_proj, self.instr_norm = nn.Linear(cfg.text_dim, d), nn.LayerNorm(d, bias=False)
+            if cfg.instr_position_embed:
+                self.instr_pos = nn.Embedding(max(CLIP_PAD_TO, 77), d)  # E_P^l (CLIP's context is 77 tokens)
+        # Eq. (2): F = [CNN([I; A]); MeanPool(P)]
+        self.encoder = UNetEncoder(3 + cfg.use_gripper_map, cfg.cnn_dim, cfg.unet_depth)
+        # Eq. (3): g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} + E_T^v
+        f_in = cfg.feat_dim if cfg.tokens == "patch" else cfg.grid ** 2  # a patch's channels, or a channel's pixels
+        self.visual_proj, self.visual_norm = nn.Linear(f_in, d), nn.LayerNorm(d)
+        self.cam_embed = nn.Embedding(K, d)  # E_C^k
+        self.step_embed = nn.Embedding(cfg.max_steps, d)  # E_S^t
+        self.loc_embed = nn.Embedding(N, d)  # E_L^{h,w} (or E_L^c for channel tokens)
+        if cfg.type_embed_instr or cfg.type_embed_visual:
+            self.type_embed = nn.Embedding(2, d)  # E_T^x (row 0), E_T^v (row 1)
+        self.transformer = HistoryTransformer(cfg)  # Eq. (4)-(6)
+        self.heads = ActionHeads(cfg)  # Eq. (7)
+
+    # -- Eq. (1)
+    def embed_instruction(self, instr: torch.Tensor, instr_mask: torch.Tensor):
+        """x~ (B,L,D_text) -> x^ (B,L',d), mask (B,L'), task logits (B,n_tasks)."""
+        if instr.shape[-1] != self.cfg.text_dim:
+            raise ValueError(f"instr has {instr.shape[-1]} features, ModelConfig.text_dim={self.cfg.text_dim}")
+        if not bool(instr_mask.any(1).all()):
+            raise ValueError("instr_mask: every instruction needs at least one real token")
+        w = instr_mask.float()[..., None]  # (B,L,1)
+        mean = (instr * w).sum(1) / w.sum(1)  # (B,D_text): (1/n) sum_l x~_l over real tokens
+        task_logits = self.heads.task_head(mean)  # W_m mean_l x~_l, Eq. (7)
+        if self.cfg.instruction_format == "avg":  # Table 7: the instruction as one averaged token
+            instr, instr_mask = mean[:, None], instr_mask[:, :1] | True  # (B,1,D_text), (B,1)
+        x = self.instr_norm(self.instr_proj(instr))  # LN(W_x x~_l), (B,L,d)
+        if self.cfg.instr_position_embed:
+            if x.shape[1] > self.instr_pos.num_embeddings:
+                raise ValueError(f"instruction of {x.shape[1]} tokens > {self.instr_pos.num_embeddings} "
+                                 "position embeddings")
+            x = x + self.instr_pos.weight[: x.shape[1]]  # + E_P^l, the word position (authors' code)
+        if self.cfg.type_embed_instr and self.cfg.attention != "cross":
+            x = x + self.type_embed.weight[0]  # Eq. (1): + E_T^x (cross-attention: in `transformer.context` instead)
+        return x, instr_mask, task_logits
+
+    # -- Eq. (2)
+    def encode_views(self, rgb: torch.Tensor, pcd: torch.Tensor, gmap: torch.Tensor, keep: torch.Tensor | None = None):
+        """One step's K views of n (episode, step) pairs: rgb/pcd (n,K,3,H,W), gmap (n,K,1,H,W) ->
+        F^ (n*K,d_v,H/16,W/16), skips, token features f (n,N_step,f_in).
+        keep: observation masking (Sec. 4.4), None = none. mask_obs 'patch': (n,K,H/16,W/16) bool, False =
+        masked patch: its RGB and gripper-map pixels are zeroed before the CNN (so F^, the skips and both
+        heads never read them) and its feature f = [F^; MeanPool(P)] is zeroed. 'step': (n,) bool, False =
+        the step's F^ is zeroed in every view (tokens and H_t); skips and MeanPool(P) stay (authors' code)."""
+        cfg, (n, K) = self.cfg, rgb.shape[:2]
+        patch_keep = None
+        if keep is not None and cfg.mask_obs == "patch":
+            patch_keep = keep.flatten(0, 1)[:, None].to(rgb.dtype)  # (n*K, 1, H/16, W/16)
+            pix = keep.repeat_interleave(cfg.patch, -2).repeat_interleave(cfg.patch, -1)[:, :, None]  # (n,K,1,H,W)
+            rgb, gmap = rgb * pix, gmap * pix
+        x = torch.cat([rgb, gmap], 2) if cfg.use_gripper_map else rgb  # (n,K,3+1,H,W) [I; A]
+        x = x.flatten(0, 1).contiguous(memory_format=torch.channels_last)  # (n*K,4,H,W)
+        fhat, skips = self.encoder(x)  # CNN([I; A]): (n*K, d_v, H/16, W/16)
+        if patch_keep is not None:
+            fhat = fhat * patch_keep  # Sec. 4.4: the masked patches' features are zero
+        elif keep is not None:  # 'step': whole steps, all K views
+            fhat = fhat * keep.to(fhat.dtype).repeat_interleave(K)[:, None, None, None]
+        f = fhat
+        if cfg.use_pcd:
+            pooled = F.avg_pool2d(pcd.flatten(0, 1), cfg.patch)  # MeanPool(P): (n*K, 3, H/16, W/16)
+            if patch_keep is not None:
+                pooled = pooled * patch_keep
+            # Eq. (2): F (n*K, d_v+3, H/16, W/16)
+            f = torch.cat([fhat, pooled.to(memory_format=torch.channels_last)], 1)
+        if cfg.tokens == "patch":
+            f = f.permute(0, 2, 3, 1).reshape(n, K * cfg.grid ** 2, cfg.feat_dim)  # (n, K*H^v*W^v, d_v+3)
+        else:
+            f = f.reshape(n, K * cfg.feat_dim, cfg.grid ** 2)  # (n, K*(d_v+3), H^v*W^v) channel tokens
+        return fhat, skips, f
+
+    # -- Eq. (3)
+    def embed_tokens(self, f: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        """f (B,S,N_step,f_in) token features at step ids `steps` (S,) -> g (B,S,N_step,d)."""
+        K, N = len(self.cfg.cameras), self.cfg.tokens_per_view
+        # E_C^k + E_L^{h,w}: (K*N, d)
+        pos = (self.cam_embed.weight[:, None] + self.loc_embed.weight[None]).reshape(K * N, -1)
+        g = self.visual_norm(self.visual_proj(f)) + pos + self.step_embed(steps)[:, None]  # LN(W_f f) + E_C + E_L + E_S
+        if self.cfg.type_embed_visual and self.cfg.attention != "cross":
+            g = g + self.type_embed.weight[1]  # Eq. (3): + E_T^v (cross-attention: in `transformer.context` instead)
+        return g
+
+    def _type_table(self) -> torch.Tensor | None:
+        """E_T (2,d), row 0 E_T^x, row 1 E_T^v, for the cross-attention context; None without type embeddings."""
+        return self.type_embed.weight if hasattr(self, "type_embed") else None
+
     def _select_cameras(self, x: torch.Tensor, name: str, dim: int) -> torch.Tensor:
         K_in = x.shape[dim]
         if K_in == len(self.cfg.cameras):
@@ -1042,27 +1163,6 @@ class Hiveformer(nn.Module):
         first = (steps == 0).view(n, *[1] * (len(shape) - 1))
         return keep | first
 
-    def _contextualise(self, g, x_instr, instr_mask, step_mask):
-        """Eq. (4)-(6) over whole episodes at once: g (B,T,N,d) visual tokens (a step's masked patches,
-        in training, are masked as history too), x_instr (B,L,d) -> G^ (B,T,N,d)."""
-        cfg = self.cfg
-        if cfg.attention == "none":  # R1: no transformer; instruction added to every token
-            return g if x_instr is None else g + _masked_mean(x_instr, instr_mask)[:, None, None]
-        if cfg.attention == "cross":  # context = input embeddings, for every layer (authors' choice)
-            ctx = self.context(g, 1)  # LN_c(g + E_T^v): (B,T,N,d)
-            c_instr = None if x_instr is None else self.context(x_instr, 0)  # LN_c(x^ + E_T^x): (B,L,d)
-            x = g
-            for layer in self.layers:
-                x = layer(x, c_instr, instr_mask, ctx if cfg.history else None, step_mask,
-                          ctx if cfg.attend_current else None)
-            return x
-        x, h_i = g, x_instr  # 'self': instruction, history and current are all refreshed per layer
-        for i, layer in enumerate(self.layers):
-            x = layer(x, h_i, instr_mask, x if cfg.history else None, step_mask)
-            if h_i is not None and i < len(self.layers) - 1:
-                h_i = layer.forward_instr(h_i, instr_mask)
-        return x
-
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         self._check(batch, ("rgb", "pcd", "gripper_map"), lead=3)
@@ -1088,10 +1188,10 @@ class Hiveformer(nn.Module):
             f = f.new_zeros(B * T, *f.shape[1:]).index_copy(0, valid, f)  # padded steps: zero features
         f = f.view(B, T, *f.shape[1:])  # (B, T, N, f_in)
         g = self.embed_tokens(f, steps_all)  # Eq. (3): (B, T, N, d)
-        ghat = self._contextualise(g, x_instr, instr_mask, step_mask)  # Eq. (4)-(6): (B,T,N,d)
+        ghat = self.transformer(g, x_instr, instr_mask, step_mask, self._type_table())  # Eq. (4)-(6): (B,T,N,d)
         # Eq. (7) heads on the real steps
         probs = None if task_logits is None else task_logits.softmax(-1).repeat_interleave(T, 0)[valid]
-        out = self.predict(pick(ghat), fhat, skips, pick(pcd), steps, probs)
+        out = self.heads(pick(ghat), fhat, skips, pick(pcd), steps, probs)
         step_logits, logp = out.pop("task_logits_step"), out.pop("heatmap_logp")
         if cfg.loss_heatmap > 0 and "action" in batch:  # the optional heatmap term of compute_loss, per real step
             out["heatmap_ce"] = heatmap_cross_entropy(logp, pick(pcd), pick(batch["action"].to(pcd))[:, :3],
@@ -1109,18 +1209,14 @@ class Hiveformer(nn.Module):
     @torch.no_grad()
     def new_cache(self, instr: torch.Tensor | None = None, instr_mask: torch.Tensor | None = None) -> InferenceCache:
         """Start B rollouts: instr (B,L,D_text), instr_mask (B,L) (ignored without instruction)."""
-        if not self.cfg.use_instruction:
-            return InferenceCache(None, None, None, past=[None] * max(1, len(self.layers)))
-        if instr_mask is None:
-            instr_mask = torch.ones(instr.shape[:2], dtype=torch.bool, device=instr.device)
-        x, m, logits = self.embed_instruction(instr, instr_mask.bool())
-        cache = InferenceCache(x, m, logits, past=[None] * max(1, len(self.layers)))
-        if self.cfg.attention == "self":  # instruction states of every layer, computed once
-            h = x
-            for layer in self.layers:
-                cache.instr_layers.append(h)
-                h = layer.forward_instr(h, m)
-        return cache
+        x = m = logits = None
+        if self.cfg.use_instruction:
+            if instr_mask is None:
+                instr_mask = torch.ones(instr.shape[:2], dtype=torch.bool, device=instr.device)
+            x, m, logits = self.embed_instruction(instr, instr_mask.bool())
+        transformer = self.transformer
+        states = list(transformer.instruction_states(x, m)) if self.cfg.attention == "self" else []  # once per rollout
+        return InferenceCache(x, m, logits, past=[None] * max(1, len(transformer.layers)), instr_layers=states)
 
     @torch.no_grad()
     def step(self, cache: InferenceCache, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -1135,30 +1231,13 @@ class Hiveformer(nn.Module):
         B = rgb.shape[0]
         step = torch.full((1,), cache.t, dtype=torch.long, device=rgb.device)
         fhat, skips, f = self.encode_views(rgb, pcd, gmap)  # one step of B rollouts: f (B,N,f_in)
-        g = self.embed_tokens(f[:, None], step)  # (B,1,N,d) tokens of the new step
-        x = g
-        if cfg.attention == "none":
-            x = g if cache.instr is None else g + _masked_mean(cache.instr, cache.instr_mask)[:, None, None]
-        elif cfg.attention == "cross":
-            c = self.context(g, 1)  # LN_c(g + E_T^v): (B,1,N,d)
-            c_instr = None if cache.instr is None else self.context(cache.instr, 0)
-            for layer in self.layers:
-                x = layer(x, c_instr, cache.instr_mask, cache.past[0], None, c if cfg.attend_current else None, cache.t)
-            if cfg.history:
-                cache.past[0] = c if cache.past[0] is None else torch.cat([cache.past[0], c], 1)  # (B,t+1,N,d)
-        else:
-            for i, layer in enumerate(self.layers):
-                h_i = cache.instr_layers[i] if cache.instr_layers else None
-                new_x = layer(x, h_i, cache.instr_mask, cache.past[i], None, cache.t)
-                if cfg.history:
-                    cache.past[i] = x if cache.past[i] is None else torch.cat([cache.past[i], x], 1)
-                x = new_x
+        g = self.embed_tokens(f[:, None], step)  # Eq. (3): (B,1,N,d) tokens of the new step
+        x = self.transformer.step(g, cache, self._type_table())  # Eq. (4)-(6), history from the cache: (B,1,N,d)
         probs = None if cache.task_logits is None else cache.task_logits.softmax(-1)
-        out = self.predict(x[:, 0], fhat, skips, pcd, step.expand(B), probs)
+        out = self.heads(x[:, 0], fhat, skips, pcd, step.expand(B), probs)  # Eq. (7)
         step_logits = out.pop("task_logits_step")
         out.pop("heatmap_logp")
         out["task_logits"] = cache.task_logits if step_logits is None else step_logits
-        cache.t += 1
         return out
 
 
@@ -1223,7 +1302,8 @@ def compute_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], c
     with torch.no_grad():
         mean = lambda x: float((x * m).sum() / n)
         metrics = {
-            "loss": float(loss.detach()), "position_mse": mean(pos), "rotation_mse": mean(rot), "gripper_loss": mean(grip),
+            "loss": float(loss.detach()), "position_mse": mean(pos), "rotation_mse": mean(rot),
+            "gripper_loss": mean(grip),
             "task_ce": float(task), "position_error_m": mean((out["position"] - a[..., :3]).norm(dim=-1)),
             "gripper_acc": mean(((out["gripper"] > 0.5) == (a[..., 7] > 0.5)).float()),
             "task_acc": float((out["task_logits"].argmax(-1) == task_id).float().mean()),
@@ -1367,7 +1447,7 @@ def keep_freed_memory() -> bool:
     0.3-0.4 CPU-s of kernel time per step, a quarter of its CPU time. With mmap and trimming
     off (mallopt M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 1 GiB) freed blocks stay in the heap: the
     same step took 0.44 s instead of 0.54 s on a 2-core AMD EPYC, bit-identical results, peak
-    RSS +12 % (`python model.py --bench` prints both with and without; the README, "Speed").
+    RSS +12 % (`python model.py --bench` and `--bench --default-malloc`; docs/results.md, "Speed").
     Linux with glibc only; elsewhere (macOS, Windows, musl) it does nothing and returns False.
     Process-wide and not undone: the programs call it once at start (train.train, evaluate.main).
     """
@@ -1409,7 +1489,8 @@ def dummy_batch(cfg: ModelConfig, batch_size: int = 2, steps: int = 3, n_tokens:
     L = n_tokens + pad_tokens
     q = F.normalize(torch.randn(B, T, 4, generator=g), dim=-1)
     return {
-        "rgb": torch.rand(B, T, K, 3, S, S, generator=g) * 2 - 1, "pcd": pcd, "gripper_map": gmap.view(B, T, K, 1, S, S),
+        "rgb": torch.rand(B, T, K, 3, S, S, generator=g) * 2 - 1, "pcd": pcd,
+        "gripper_map": gmap.view(B, T, K, 1, S, S),
         "instr": torch.randn(B, L, cfg.text_dim, generator=g),
         "instr_mask": torch.arange(L)[None].expand(B, L) < n_tokens,
         "step_mask": torch.ones(B, T, dtype=torch.bool),
@@ -1500,8 +1581,9 @@ def profile_parts(model: "Hiveformer", batch: dict[str, torch.Tensor], repeats: 
     the inputs it received in a real step and backpropagating the output gradients it received there
     (same values and memory layout: channels-last convolutions are fast or slow by the gradient's
     layout). Parts: the UNet encoder (Eq. 2), the transformer (Eq. 4-6), the position decoder and the
-    rotation head (Eq. 7). The replays copy their inputs, so their sum can exceed the full step.""" 
-    parts = {"encoder": model.encoder, "transformer": model.layers, "decoder": model.decoder, "rot_head": model.rot_head}
+    rotation head (Eq. 7). The replays copy their inputs, so their sum can exceed the full step."""
+    parts = {"encoder": model.encoder, "transformer": model.transformer.layers, "decoder": model.heads.decoder,
+             "rot_head": model.heads.rot_head}
     calls: dict[str, list] = {name: [] for name in parts}  # per part: [module, args, kwargs, output grads]
     hooks = []
 
@@ -1543,51 +1625,40 @@ def profile_parts(model: "Hiveformer", batch: dict[str, torch.Tensor], repeats: 
     return result
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--preset", default="hiveformer", help="hiveformer (= R8), R1..R7, no_history, one_view, "
-                        "no_instruction, instr_avg, no_type_instr, no_type_embeddings, clip, minilm, onehot")
-    parser.add_argument("--camera", default="wrist", help="camera of the one_view preset")
-    parser.add_argument("--bench", action="store_true", help="time a training step at the authors' shapes")
-    parser.add_argument("--summary", action="store_true", help="print the config and parameters per part")
-    parser.add_argument("--batch-size", type=int, default=8, help="bench: episodes per batch")
-    parser.add_argument("--steps", type=int, default=6, help="bench: steps per episode")
-    parser.add_argument("--repeats", type=int, default=5, help="bench: timed steps (after one warm-up)")
-    parser.add_argument("--threads", type=int, default=2, help="bench: torch threads")
-    parser.add_argument("--default-malloc", action="store_true", help="bench: leave glibc's malloc as it is "
-                        "(without keep_freed_memory, which the programs call)")
-    parser.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
-    parser.error = lambda message: parser.exit(2, f"{parser.prog}: error: {message} (python model.py --help lists "
-                                                  f"the options)\n")  # one line, without the 30-line usage
-    import inspect
-    notes = {}  # field name -> its comment in the dataclass, as the --help text
-    for line in inspect.getsource(ModelConfig).splitlines():
-        if "  # " in line and ": " in line and " = " in line:
-            notes[line.split(":")[0].strip()] = line.split("  # ", 1)[1]
-    for f in dataclasses.fields(ModelConfig):  # every config field as an override, --dim 128 ...
-        flag, kw = "--" + f.name.replace("_", "-"), dict(default=None, help=f"{notes.get(f.name, '')} [default: {f.default}]")
-        if isinstance(f.default, bool):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, **kw)
-        elif isinstance(f.default, tuple):
-            parser.add_argument(flag, nargs="+", **kw)
-        else:
-            parser.add_argument(flag, type=type(f.default), **kw)
-    args = parser.parse_args()
-    overrides: dict[str, Any] = {}
+@dataclass
+class ModelCLI:
+    """model.py's command line: a preset of ModelConfig with any of its fields overridden (--dim 128
+    ...), then --summary (the default) or --bench."""
+    # hiveformer (= R8), R1..R7, no_history, one_view, no_instruction, instr_avg, no_type_instr,
+    # no_type_embeddings, clip, minilm, onehot
+    preset: str = "hiveformer"
+    camera: str = "wrist"  # camera of the one_view preset
+    bench: bool = False  # time a training step at the authors' shapes
+    summary: bool = False  # print the config and parameters per part (what happens without --bench)
+    batch_size: int = 8  # bench: episodes per batch
+    steps: int = 6  # bench: steps per episode
+    repeats: int = 5  # bench: timed steps (after one warm-up)
+    threads: int = 2  # bench: torch threads
+    # bench: leave glibc's malloc as it is (without keep_freed_memory, which the programs call)
+    default_malloc: bool = False
+    model: Annotated[ModelConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=ModelConfig)  # the preset's fields
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:  # user errors (unknown preset, a bad override) end in one line naming the value; --debug: the traceback
-        for name in ("batch_size", "steps", "repeats", "threads"):
-            if getattr(args, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: expected a positive integer")
-        overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(ModelConfig) if getattr(args, f.name) is not None}
-        cfg = ModelConfig.preset(args.preset, camera=args.camera, **overrides)
+        name, camera = sim.option_value(argv, "--preset") or "hiveformer", sim.option_value(argv, "--camera") or "wrist"
+        default = ModelCLI(preset=name, camera=camera, model=ModelConfig.preset(name, camera=camera))
+        args, _ = sim.parse_cli(ModelCLI, argv, "model.py", __doc__.split("\n")[0], default=default)
+        for flag in ("batch_size", "steps", "repeats", "threads"):
+            if getattr(args, flag) < 1:
+                raise ValueError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: expected a positive integer")
+        cfg = args.model
         net = None if args.bench else Hiveformer(cfg)
-    except Exception as e:  # everything here follows from the command line's values
-        if args.debug:
+    except sim.USER_ERRORS as e:  # everything here follows from the command line's values
+        if "--debug" in argv:
             raise
-        why = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
-        if not isinstance(e, ValueError) or not str(e).startswith(("unknown preset", "--")):
-            why += f" (preset {args.preset!r}, overrides {overrides}; see python model.py --help)"
-        raise SystemExit(f"model.py: error: {why}") from None
+        sim.fail("model.py", f"{e} (see model.py --help)")
     if args.bench:
         load0 = os.getloadavg()[0]
         r = bench(cfg, args.batch_size, args.steps, args.repeats, args.threads, not args.default_malloc)
@@ -1601,7 +1672,8 @@ def main():
         print(f"peak RSS: {r['peak_rss_gb']:.3f} GiB   parameters: {r['parameters']:,}")
         print(f"inference: one {args.steps}-step episode with the history cache: {r['episode_inference_s']:.3f} s")
         flops = r["step_gflop"] / r["step_s"]
-        print(f"FLOPs of a step (torch.utils.flop_counter): {r['step_gflop']:.2f} GFLOP -> {flops:.1f} GFLOP/s achieved, "
+        print(f"FLOPs of a step (torch.utils.flop_counter): {r['step_gflop']:.2f} GFLOP -> "
+              f"{flops:.1f} GFLOP/s achieved, "
               f"{flops / r['matmul_gflops']:.0%} of this machine's {r['matmul_gflops']:.0f} GFLOP/s float32 matmul")
         parts, total = r["parts_s"], sum(r["parts_s"].values())
         print(f"forward + backward of each part, replayed alone (sum {total:.3f} s vs the step's {r['step_s']:.3f} s): "

@@ -47,7 +47,8 @@ ground-truth button positions. This module is that workflow:
 Commands:
     python robot.py --backend sim --checkpoint runs/X --instruction "press the red button, then the blue one"
     python robot.py --backend sim --record --episodes 100 --out data/sim_real_layout_push_buttons
-    python robot.py --backend ur5 --calibrate --tag-pose 0.5 -0.3 0.0 1 0 0 0 --tag-size 0.08  # tag face up, x along base x
+    # tag face up, x along base x:
+    python robot.py --backend ur5 --calibrate --tag-pose 0.5 -0.3 0.0 1 0 0 0 --tag-size 0.08
     python robot.py --backend ur5 --tcp-offset 0 0 D 0 0 0 --workspace-lo ... --workspace-hi ... --checkpoint runs/X \
         --instruction "push the red button, then push the blue button" [--dry-run]   # D: flange -> TCP (m)
     python robot.py --backend ur5 ... --record --scene scenes.jsonl --out data/real_push_buttons
@@ -73,8 +74,6 @@ Deviations from the paper:
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import importlib
 import inspect
 import json
@@ -85,18 +84,20 @@ import re
 import threading
 from collections import Counter
 import time
-import typing
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Protocol, runtime_checkable
 
 # MUJOCO_GL: sim.py sets the platform default (sim.set_default_mujoco_gl) before it imports mujoco
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep: a busy CPU no longer doubles CPU time (README)
+# before torch: idle OpenMP threads sleep, not spin (docs/results.md, "Threads")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 from PIL import Image
 
+import demos
+import evaluate
 import sim
 from sim import (axis_angle_to_quat, matrix_to_quat, quat_normalize, quat_to_axis_angle,  # the project's
                  quat_to_matrix, rotation_angle_deg)  # one set of rotation helpers (xyzw)
@@ -145,7 +146,8 @@ class RobotConfig:
     home_pose: tuple[float, ...] = ()  # xyz + xyzw (world); "" = above the workspace centre, current orientation
     # ur5 hardware
     robot_host: str = "192.168.1.102"  # UR controller address (RTDE)
-    tcp_offset: tuple[float, ...] = ()  # ur5, required: the RG2's TCP in the flange frame, x y z (m) rx ry rz (axis-angle, rad), set with setTcp
+    # ur5, required: the RG2's TCP in the flange frame, x y z (m) rx ry rz (axis-angle, rad), set with setTcp
+    tcp_offset: tuple[float, ...] = ()
     gripper_host: str = "192.168.1.1"  # OnRobot Compute Box address (Modbus TCP)
     gripper_port: int = 502  # Modbus TCP port of the Compute Box
     gripper_unit: int = 65  # Modbus unit id of the RG2
@@ -160,9 +162,12 @@ class RobotConfig:
     warmup_frames: int = 30  # frames discarded at start for auto-exposure
     frame_timeout: float = 5.0  # s, longest wait for a frame before a CameraError
     calibration: str = "calibration.json"  # extrinsics file written by --calibrate, read by the ur5 backend
-    base_pose: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # robot base in the policy's world frame, xyz + xyzw
+    # robot base in the policy's world frame, xyz + xyzw
+    base_pose: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
     tool_quat: tuple[float, ...] = (0.0, 0.0, 0.0, 1.0)  # xyzw, q_tcp = q_policy * q_tool
-    tag_pose: tuple[float, ...] = ()  # --calibrate: AprilTag's tag frame (x right, y down, z INTO the tag) in the base frame, xyz + xyzw; face up, x along base x: X Y Z 1 0 0 0
+    # --calibrate: AprilTag's tag frame (x right, y down, z INTO the tag) in the base frame, xyz + xyzw;
+    # face up, x along base x: X Y Z 1 0 0 0
+    tag_pose: tuple[float, ...] = ()
     tag_size: float = 0.08  # --calibrate: tag side (m, black border to black border)
     tag_id: int = 0  # --calibrate: id of the tag36h11 marker
     calib_frames: int = 10  # --calibrate: detections averaged per camera
@@ -251,12 +256,6 @@ def matrix_to_pose(T: np.ndarray) -> np.ndarray:
     return np.concatenate([T[:3, 3], matrix_to_quat(T[:3, :3])])
 
 
-def rotation_angle_deg(q1: np.ndarray, q2: np.ndarray) -> float:
-    """Angle (degrees) of the rotation between two orientations, sign-invariant."""
-    d = abs(float(np.dot(quat_normalize(q1), quat_normalize(q2))))
-    return math.degrees(2 * math.acos(min(1.0, d)))
-
-
 def face_up_tag_quat(yaw: float = 0.0) -> np.ndarray:
     """xyzw orientation, in the base frame, of AprilTag's tag frame for a tag lying face up on the table.
 
@@ -308,8 +307,8 @@ def preprocess_views(rgb: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
            "depth": np.stack([v[1] for v in views]),  # (K,S,S) float32
            "intrinsics": np.stack([v[2] for v in views]),  # (K,3,3)
            "extrinsics": np.asarray(extrinsics, dtype=np.float32)}  # (K,4,4)
-    import demos  # the project's one back-projection, so a stored pcd is exactly demos.pcd_from_depth's
-    out["pcd"] = demos.pcd_from_depth(out["depth"], out["intrinsics"], out["extrinsics"])  # (K,S,S,3) world
+    # (K,S,S,3) world; demos' back-projection, as stored
+    out["pcd"] = demos.pcd_from_depth(out["depth"], out["intrinsics"], out["extrinsics"])
     return out
 
 
@@ -355,7 +354,6 @@ class Policy(Protocol):
 
 def load_policy(run_dir: str) -> Policy:
     """A trained checkpoint as a Policy (evaluate.py owns the checkpoint format)."""
-    import evaluate  # lazy: torch and the model are only needed when a checkpoint is run
     policy = evaluate.load_policy(run_dir)
     if not isinstance(policy, Policy):
         raise TypeError(f"evaluate.load_policy({run_dir!r}) returned {type(policy).__name__}, not a robot.Policy")
@@ -387,8 +385,10 @@ class Robot(ABC):
         self.cfg = cfg
         self.lo, self.hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         if self.lo.shape != (3,) or self.hi.shape != (3,) or np.any(self.lo >= self.hi):
-            raise ValueError(f"workspace box must be two xyz corners with lo < hi, got lo={self.lo.tolist()} hi={self.hi.tolist()}")
-        for name, value, cap in (("speed", cfg.speed, cfg.max_speed), ("acceleration", cfg.acceleration, cfg.max_acceleration)):
+            raise ValueError(f"workspace box must be two xyz corners with lo < hi, got lo={self.lo.tolist()} "
+                             f"hi={self.hi.tolist()}")
+        for name, value, cap in (("speed", cfg.speed, cfg.max_speed),
+                                 ("acceleration", cfg.acceleration, cfg.max_acceleration)):
             if not 0 < value <= cap:
                 raise ValueError(f"--{name} {value} outside (0, {cap}] (the cap is --max-{name})")
         self.recording = False  # True: move() returns the dense 10 Hz stream in info["dense"]
@@ -502,7 +502,8 @@ class SimRobot(Robot):
     def _set_obs(self, raw: dict[str, np.ndarray]) -> None:
         obs = dict(raw)
         if self.cfg.cameras == "real":  # the real cameras' pipeline on the 1280x720 renders
-            obs.update(preprocess_views(raw["rgb"], raw["depth"], raw["intrinsics"], raw["extrinsics"], self.cfg.image_size))
+            obs.update(preprocess_views(raw["rgb"], raw["depth"], raw["intrinsics"], raw["extrinsics"],
+                                        self.cfg.image_size))
         self._obs = obs
 
     def observe(self) -> dict[str, np.ndarray]:
@@ -518,8 +519,8 @@ class SimRobot(Robot):
         raw, reward, terminated, truncated, info = self.env.step(action.astype(np.float32))
         self._set_obs(raw)
         self.info = info
-        out = {"reward": reward, "terminated": terminated, "truncated": truncated, "success": info.get("success", False),
-               "failure": info.get("failure")}
+        out = {"reward": reward, "terminated": terminated, "truncated": truncated,
+               "success": info.get("success", False), "failure": info.get("failure")}
         if self.recording:
             dt = self.sim.TICK_STEPS * self.sim.TIMESTEP  # s between two of sim.py's dense ticks (20 Hz)
             out["dense"] = dense_ticks_from_sim(info["dense"], dt, self.cfg.record_hz, self._obs)
@@ -536,7 +537,8 @@ class SimRobot(Robot):
         self.env.close()
 
 
-def dense_ticks_from_sim(dense: dict[str, np.ndarray], dt: float, hz: float, end_obs: dict[str, np.ndarray]) -> list[dict]:
+def dense_ticks_from_sim(dense: dict[str, np.ndarray], dt: float, hz: float,
+                         end_obs: dict[str, np.ndarray]) -> list[dict]:
     """sim.py's per-tick record of one macro-step (20 Hz) -> ticks at `hz`, each a dict of
     joint_velocities (6,), joint_positions (6,), gripper_pose (7,), gripper_open, obs. Only the
     last tick carries an observation (the sim renders at macro-step ends); it is always kept."""
@@ -799,8 +801,8 @@ class RG2Gripper(Gripper):
         while self.regs.read(self.REG_STATUS)[0] & 1:  # bit 0: busy
             if time.monotonic() > deadline:
                 self.regs.write(self.REG_CONTROL, [self.CMD_STOP])
-                raise GripperError(f"RG2 still busy {self.cfg.gripper_timeout} s after the {'open' if open_ else 'close'} "
-                                   f"command (width {self.width():.4f} m): stopped it")
+                raise GripperError(f"RG2 still busy {self.cfg.gripper_timeout} s after the "
+                                   f"{'open' if open_ else 'close'} command (width {self.width():.4f} m): stopped it")
             time.sleep(0.02)
         self.is_open = open_
 
@@ -838,7 +840,8 @@ class RealSenseCameras:
     def _start(self, name: str, serial: str, devices: dict[str, Any]) -> None:
         rs, cfg = self.rs, self.cfg
         if serial not in devices:
-            raise CameraError(f"camera {name}: RealSense {serial} not connected (connected: {sorted(devices) or 'none'})")
+            raise CameraError(f"camera {name}: RealSense {serial} not connected "
+                              f"(connected: {sorted(devices) or 'none'})")
         usb = devices[serial].get_info(rs.camera_info.usb_type_descriptor)
         if usb.startswith("2"):
             raise CameraError(f"camera {name} ({serial}) is on USB {usb}: 1280x720 depth + colour at "
@@ -858,7 +861,8 @@ class RealSenseCameras:
         try:
             frames = self.pipelines[k].wait_for_frames(int(self.cfg.frame_timeout * 1000))
         except RuntimeError as e:
-            raise CameraError(f"camera {self.names[k]} ({self.serials[k]}): no frame within {self.cfg.frame_timeout:g} s "
+            raise CameraError(f"camera {self.names[k]} ({self.serials[k]}): no frame within "
+                              f"{self.cfg.frame_timeout:g} s "
                               f"({e}); check the USB 3 cable and that no other program holds the camera") from e
         return self.aligns[k].process(frames)  # depth re-projected into the colour camera
 
@@ -931,10 +935,12 @@ def check_camera_poses(T_base_cam: np.ndarray, names: tuple[str, ...], table_z: 
     z-up, e.g. the identity quaternion, mirrors every camera below the table, looking up)."""
     for k, name in enumerate(names):
         z = float(T_base_cam[k, 2, 3])
-        elevation = math.degrees(math.asin(float(np.clip(T_base_cam[k, 2, 2], -1.0, 1.0))))  # optical axis vs horizontal
+        # optical axis vs horizontal
+        elevation = math.degrees(math.asin(float(np.clip(T_base_cam[k, 2, 2], -1.0, 1.0))))
         problems = []
         if z <= table_z:
-            problems.append(f"its centre is at z = {z:.3f} m, {table_z - z:.3f} m below the table / tag plane z = {table_z:.3f} m")
+            problems.append(f"its centre is at z = {z:.3f} m, {table_z - z:.3f} m below the table / tag plane "
+                            f"z = {table_z:.3f} m")
         if elevation >= 0:
             problems.append(f"its optical axis points {elevation:.1f} deg above the horizontal, away from the table")
         if problems:
@@ -944,11 +950,6 @@ def check_camera_poses(T_base_cam: np.ndarray, names: tuple[str, ...], table_z: 
                 f"z INTO the tag): a tag lying face up has its z axis pointing down, so its quaternion is never "
                 f"0 0 0 1; with the tag's x along the base's +x it is 1 0 0 0 (xyzw), in general "
                 f"robot.face_up_tag_quat(yaw). Recalibrate with the corrected --tag-pose")
-
-
-def save_text_atomic(path: str | Path, text: str) -> None:
-    """`text` to `path` with the project's one atomic writer (sim.atomic_write)."""
-    sim.atomic_write(path, lambda p: p.write_text(text))
 
 
 def load_calibration(path: str | Path, names: tuple[str, ...]) -> np.ndarray:
@@ -968,7 +969,8 @@ def load_calibration(path: str | Path, names: tuple[str, ...]) -> np.ndarray:
     except (KeyError, ValueError, TypeError, IndexError) as e:
         raise CalibrationError(f"{path}: malformed calibration file or camera missing ({type(e).__name__}: {e}); "
                                f"cameras needed: {list(names)}") from e
-    if Ts.shape[1:] != (4, 4) or not np.allclose(Ts[:, :3, :3] @ Ts[:, :3, :3].transpose(0, 2, 1), np.eye(3), atol=1e-4):
+    if Ts.shape[1:] != (4, 4) or not np.allclose(Ts[:, :3, :3] @ Ts[:, :3, :3].transpose(0, 2, 1), np.eye(3),
+                                                 atol=1e-4):
         raise CalibrationError(f"{path}: T_base_cam entries must be rigid 4x4 transforms")
     check_camera_poses(Ts, tuple(names), table_z, str(path))
     return Ts
@@ -985,7 +987,8 @@ class UR5Robot(Robot):
                              "frame: --workspace-lo X Y Z --workspace-hi X Y Z (measure it on your table)")
         super().__init__(cfg, cfg.workspace_lo, cfg.workspace_hi)
         if len(cfg.base_pose) != 7 or len(cfg.tool_quat) != 4:
-            raise ValueError(f"--base-pose needs 7 values (xyz + xyzw), --tool-quat 4; got {cfg.base_pose}, {cfg.tool_quat}")
+            raise ValueError(f"--base-pose needs 7 values (xyz + xyzw), --tool-quat 4; "
+                             f"got {cfg.base_pose}, {cfg.tool_quat}")
         self.T_world_base = pose_to_matrix(np.asarray(cfg.base_pose, dtype=np.float64))
         self.T_tool = np.eye(4)
         self.T_tool[:3, :3] = quat_to_matrix(cfg.tool_quat)  # policy gripper frame -> UR TCP frame
@@ -1035,14 +1038,16 @@ class UR5Robot(Robot):
 
     def _tick(self) -> None:
         """One sample of the dense stream (--record): joint state, gripper, observation."""
-        self._ticks.append({"joint_velocities": self.arm.joint_velocities(), "joint_positions": self.arm.joint_positions(),
+        self._ticks.append({"joint_velocities": self.arm.joint_velocities(),
+                            "joint_positions": self.arm.joint_positions(),
                             "gripper_pose": self.tcp_pose(), "gripper_open": self._gripper_cmd, "obs": self.observe()})
 
     def _move(self, action: np.ndarray) -> dict[str, Any]:
         self._ticks = []
         period = 1.0 / self.cfg.record_hz
         tick = self._tick if self.recording else None
-        self.arm.move_linear(self._to_base(action[:7]), on_tick=tick, tick_period=period)  # arm first, old gripper state
+        # arm first, old gripper state
+        self.arm.move_linear(self._to_base(action[:7]), on_tick=tick, tick_period=period)
         if action[7] != self._gripper_cmd:  # then the gripper
             self._gripper_cmd = float(action[7])
             self.gripper.set_open(bool(action[7]))
@@ -1116,17 +1121,18 @@ def run_policy(robot: Robot, policy: Policy, instruction: str, max_steps: int, o
                 log.error("step %d refused: %s", t, e)
                 info = {"failure": f"refused: {e}", "terminated": True, "success": False}
             rec.update({k: info[k] for k in ("reward", "success", "failure", "dry_run") if k in info})
-            log.info("step %d: action %s -> %s", t, rec["action"], {k: rec[k] for k in ("success", "failure") if k in rec})
+            log.info("step %d: action %s -> %s", t, rec["action"],
+                     {k: rec[k] for k in ("success", "failure") if k in rec})
         records.append(rec)
         if out is not None:  # rewritten whole after every step: a crash leaves a complete log
-            save_text_atomic(out / "steps.jsonl", "".join(json.dumps(r) + "\n" for r in records))
+            sim.write_text(out / "steps.jsonl", "".join(json.dumps(r) + "\n" for r in records))
         if done:
             break
     summary = {"instruction": instruction, "steps": sum("action" in r for r in records),
                "success": info.get("success"), "failure": info.get("failure"),
                "seconds": round(time.monotonic() - t0, 2), "backend": type(robot).__name__}
     if out is not None:
-        save_text_atomic(out / "summary.json", json.dumps(summary, indent=1))
+        sim.write_text(out / "summary.json", json.dumps(summary, indent=1))
     log.info("episode over: %s", summary)
     return summary
 
@@ -1154,7 +1160,8 @@ class ExpertEnv:
             input(f"Place the objects as in the scene line for variation {variation}, then press Enter ")
             self.robot.home()
             spec = sim.variation_spec(self.task, variation)
-            self.info = {"instructions": sim.instructions(self.task, spec), "variation": {"id": variation, "spec": spec},
+            self.info = {"instructions": sim.instructions(self.task, spec),
+                         "variation": {"id": variation, "spec": spec},
                          "success": False, "failure": None, "step": 0}
         self.steps = 0
         obs = self.robot.observe()
@@ -1186,7 +1193,6 @@ def keyframe_ticks(ticks: list[dict]) -> tuple[list[int], str | None]:
     Real robot: every tick has an observation, the keyframes are used as found. Sim: observations
     exist only at macro-step ends, so each keyframe is snapped to the end of its macro-step (several
     in one step collapse); the episode is kept only when every macro-step holds a keyframe."""
-    import demos
     g = np.array([t["gripper_open"] for t in ticks], dtype=np.float64)  # (N,)
     v = np.stack([np.asarray(t["joint_velocities"], dtype=np.float64) for t in ticks])  # (N,6)
     keys = demos.keyframes(g, v)
@@ -1202,10 +1208,10 @@ def keyframe_ticks(ticks: list[dict]) -> tuple[list[int], str | None]:
 def episode_from_ticks(ticks: list[dict], keys: list[int], info: dict, meta: dict) -> dict[str, Any]:
     """demos.py's episode dict: observation o_t at tick starts[t], target action a_{t+1} = the
     gripper pose and state reached at keyframe keys[t]; the dense stream between them."""
-    import demos
     starts = [0] + keys[:-1]
     actions = [np.concatenate([ticks[k]["gripper_pose"], [ticks[k]["gripper_open"]]]).astype(np.float32) for k in keys]
-    dense = [{f: np.stack([np.asarray(ticks[j][f], dtype=np.float32) for j in range(a + 1, b + 1)]) for f in DENSE_FIELDS}
+    dense = [{f: np.stack([np.asarray(ticks[j][f], dtype=np.float32) for j in range(a + 1, b + 1)])
+              for f in DENSE_FIELDS}
              for a, b in zip(starts, keys)]  # per macro-step: (n_ticks, ...) each
     rollout = demos.Rollout(observations=[ticks[i]["obs"] for i in starts], actions=actions, info=info, dense=dense,
                             initial_obs=ticks[0]["obs"])
@@ -1215,7 +1221,6 @@ def episode_from_ticks(ticks: list[dict], keys: list[int], info: dict, meta: dic
 def record(cfg: RobotConfig) -> dict[str, Any]:
     """--record: demos.py's expert solves the task through the robot, sampled at record_hz;
     keyframes -> episodes in demos.py's layout under cfg.out (+ metadata.json)."""
-    import demos
     if cfg.dry_run:
         raise ValueError("--record moves the robot to record demonstrations: it cannot be combined with --dry-run")
     if cfg.task not in demos.EXPERTS:
@@ -1231,9 +1236,11 @@ def record(cfg: RobotConfig) -> dict[str, Any]:
                 d = json.loads(ln)
                 jobs.append((int(d["variation"]), d["privileged"]))
             except (ValueError, KeyError, TypeError) as e:
-                raise ValueError(f"{cfg.scene}:{i}: expected {{\"variation\": ID, \"privileged\": {{...}}}} ({e})") from None
+                raise ValueError(f"{cfg.scene}:{i}: expected "
+                                 f"{{\"variation\": ID, \"privileged\": {{...}}}} ({e})") from None
     else:
-        vids = [int(v) for v in cfg.variations.split(",")] if cfg.variations else list(sim.variation_ids(cfg.task, "train"))[:10]
+        vids = ([int(v) for v in cfg.variations.split(",")] if cfg.variations
+                else list(sim.variation_ids(cfg.task, "train"))[:10])
         jobs = [(vids[e % len(vids)], None) for e in range(cfg.episodes)]
     out, S = Path(cfg.out), cfg.image_size
     cams = list(REAL_CAMERAS if cfg.backend == "ur5" or cfg.cameras == "real" else sim.CAMERAS)
@@ -1257,8 +1264,9 @@ def record(cfg: RobotConfig) -> dict[str, Any]:
                 ok = rollout.success if cfg.backend == "sim" else input("Solved? [y/N] ").strip().lower() == "y"
                 keys, failure = keyframe_ticks(env.ticks) if ok else ([], rollout.failure or "not_solved")
                 if failure is None:
-                    meta = {"format": demos.EPISODE_FORMAT, "task": cfg.task, "variation": v, "episode": n, "seed": seed,
-                            "attempt": attempt, "discarded": why, **settings, "code_version": demos.code_version(),
+                    meta = {"format": demos.EPISODE_FORMAT, "task": cfg.task, "variation": v, "episode": n,
+                            "seed": seed, "attempt": attempt, "discarded": why, **settings,
+                            "code_version": demos.code_version(),
                             "source": f"robot.py --backend {cfg.backend} --record", "record_hz": cfg.record_hz}
                     demos.save_episode(path, episode_from_ticks(env.ticks, keys, rollout.info, meta))
                     saved.append(str(path))
@@ -1289,36 +1297,31 @@ def run_calibration(cfg: RobotConfig) -> dict[str, Any]:
                                    cfg.tag_id, cfg.tag_size, cfg.calib_frames)
     finally:
         cameras.close()
-    save_text_atomic(cfg.calibration, json.dumps(result, indent=1))
+    sim.write_text(cfg.calibration, json.dumps(result, indent=1))
     log.info("wrote %s", cfg.calibration)
     return result
 
 
-def _field_help(cls: type) -> dict[str, str]:
-    """The comment after each dataclass field, used as its --help text."""
-    src = inspect.getsource(cls)
-    return {m.group(1): m.group(2).strip() for m in re.finditer(r"^\s+(\w+): [^\n]*?  # ([^\n]*)$", src, re.M)}
-
-
-def parse_args(argv: list[str] | None = None) -> RobotConfig:
-    """The CLI, one flag per RobotConfig field (tuples take several values)."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    helps, hints = _field_help(RobotConfig), typing.get_type_hints(RobotConfig)
-    for f in dataclasses.fields(RobotConfig):
-        flag, typ = "--" + f.name.replace("_", "-"), hints[f.name]
-        if typ is bool:
-            parser.add_argument(flag, action="store_true", help=helps.get(f.name))
-        elif typing.get_origin(typ) is tuple:
-            parser.add_argument(flag, nargs="*", type=typing.get_args(typ)[0], default=f.default, help=helps.get(f.name))
-        else:
-            parser.add_argument(flag, type=typ, default=f.default, help=helps.get(f.name))
-    args = vars(parser.parse_args(argv))
-    return RobotConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in args.items()})
+def parse_args(argv: list[str] | None = None) -> tuple[RobotConfig, bool]:
+    """robot.py's command line (sim.parse_cli; tuples take several values): the config and --debug."""
+    return sim.parse_cli(RobotConfig, argv, "robot.py", __doc__.split("\n")[0])
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    cfg = parse_args(argv)
+    """The command line. User errors (sim.USER_ERRORS: bad values, a missing checkpoint or calibration,
+    a robot or camera that does not answer) end in one 'robot.py: error: ...' line and exit status 2;
+    --debug shows the traceback instead."""
+    cfg, debug = parse_args(argv)
+    try:
+        return run(cfg)
+    except (*sim.USER_ERRORS, MissingDependencyError) as e:  # MissingDependencyError: an optional extra not installed
+        if debug:
+            raise
+        sim.fail("robot.py", e)
+
+
+def run(cfg: RobotConfig) -> dict[str, Any]:
+    """What the command line asks for: --calibrate, --record, or a policy / replay run."""
     logging.basicConfig(level=logging.DEBUG if cfg.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if cfg.calibrate:
@@ -1327,7 +1330,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         summary = record(cfg)
     else:
         if cfg.replay:  # the sim replays the recorded scene: its seed, variation and instruction
-            import demos
             ep = demos.load_episode(cfg.replay)
             policy: Policy = ReplayPolicy(ep["action"])
             cfg.max_steps = cfg.max_steps or len(ep["action"])

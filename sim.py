@@ -52,7 +52,13 @@ Further details of the API
       name raises a KeyError listing them. Every one of the nine categories has at least one task.
     * Task.graspables may name articulated bodies (the drawer, the tap knob): the grasp rule welds
       them to the hand like free objects, and their joints keep them on their slide / hinge.
-    * env.solve_ik / env.path_clear / env.held / env.tcp_pose() for experts and robot.py.
+    * Env's parts: env.cameras (Cameras: names, image size, intrinsics, render), env.arm (ArmKinematics:
+      fk, solve_ik, path_clear, home_q, tcp_pose), env.held; quaternions xyzw (see "Rotation helpers").
+
+Shared plumbing (here because sim.py is the bottom of the dependency order, sim -> demos -> model
+-> evaluate -> train): `atomic_write` / `write_text` / `write_json`, the project's one file writer;
+`parse_cli`, every program's command line (tyro over the program's config dataclass, user errors
+in one line, `fail`).
 
 Deviations from the paper
     * MuJoCo instead of CoppeliaSim/PyRep/RLBench; all geometry is primitive (boxes, capsules,
@@ -107,19 +113,24 @@ def set_default_mujoco_gl(platform: str | None = None, environ: "os._Environ[str
 set_default_mujoco_gl()  # before `import mujoco`: MuJoCo reads MUJOCO_GL once, at import
 
 import abc
-import argparse
-import dataclasses
+import contextlib
 import difflib
+import io
 import json
 import math
+import re
 import statistics
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NoReturn, Sequence, TypeVar
 
 import mujoco
 import numpy as np
+import tyro
+
+_C = TypeVar("_C")  # a config dataclass (parse_cli)
 
 # ----------------------------------------------------------------------------------------------
 # Constants
@@ -167,52 +178,35 @@ VISUAL = 'contype="0" conaffinity="0"'
 
 
 # ----------------------------------------------------------------------------------------------
-# Small math helpers (quaternions: xyzw at the API, wxyz inside MuJoCo)
+# Rotation helpers. One convention: quaternions are xyzw = (x, y, z, w), the order of the actions,
+# of gripper_pose in observations, of privileged() poses and of robot.py (RLBench's gripper_pose
+# order). MuJoCo stores them wxyz (body quat / xquat, free-joint qpos, weld eq_data):
+# xyzw_to_wxyz / wxyz_to_xyzw convert at that boundary, and the two helpers that only ever fill
+# MuJoCo's own arrays, yaw_quat (body orientations) and quat_mul (mju_mulQuat: weld offsets, the
+# IK's error), take and return wxyz like MuJoCo.
 # ----------------------------------------------------------------------------------------------
 def xyzw_to_wxyz(q: Sequence[float]) -> np.ndarray:
+    """xyzw -> MuJoCo's wxyz."""
     return np.array([q[3], q[0], q[1], q[2]], dtype=np.float64)
 
 
 def wxyz_to_xyzw(q: Sequence[float]) -> np.ndarray:
+    """MuJoCo's wxyz -> xyzw."""
     return np.array([q[1], q[2], q[3], q[0]], dtype=np.float64)
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions."""
+    """Hamilton product a b of wxyz quaternions (MuJoCo's order; see above)."""
     out = np.zeros(4)
     mujoco.mju_mulQuat(out, a, b)
     return out
 
 
-def mat_to_quat(mat: np.ndarray) -> np.ndarray:
-    """3x3 rotation -> wxyz quaternion."""
-    out = np.zeros(4)
-    mujoco.mju_mat2Quat(out, np.ascontiguousarray(mat, dtype=np.float64).reshape(9))
-    return out
-
-
-def quat_to_mat(q_wxyz: np.ndarray) -> np.ndarray:
-    out = np.zeros(9)
-    mujoco.mju_quat2Mat(out, np.asarray(q_wxyz, dtype=np.float64))
-    return out.reshape(3, 3)
-
-
-def rotation_error(q_target: np.ndarray, q_current: np.ndarray) -> np.ndarray:
-    """World-frame rotation vector taking q_current to q_target (both wxyz)."""
-    conj = q_current * np.array([1, -1, -1, -1])
-    e = quat_mul(q_target, conj)
-    if e[0] < 0:
-        e = -e
-    s = np.linalg.norm(e[1:])
-    return np.zeros(3) if s < 1e-12 else e[1:] * (2 * math.atan2(s, e[0]) / s)
-
-
 def yaw_quat(yaw: float) -> np.ndarray:
+    """wxyz quaternion (MuJoCo's order; see above) of a rotation by yaw (rad) about world z."""
     return np.array([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
 
 
-# The xyzw API of the rest of the project (actions, robot poses; robot.py, demos.py): built on
-# the wxyz helpers above, so each rotation formula exists once.
 def quat_normalize(q: Sequence[float]) -> np.ndarray:
     """q / |q|; ValueError naming q when it has no direction (zero, inf or nan)."""
     q = np.asarray(q, dtype=np.float64)
@@ -223,14 +217,23 @@ def quat_normalize(q: Sequence[float]) -> np.ndarray:
 
 
 def quat_to_matrix(q_xyzw: Sequence[float]) -> np.ndarray:
-    """xyzw quaternion (any norm > 0) -> 3x3 rotation."""
-    return quat_to_mat(xyzw_to_wxyz(quat_normalize(q_xyzw)))
+    """xyzw quaternion (any norm > 0) -> 3x3 rotation matrix (MuJoCo's mju_quat2Mat)."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    if not abs(1.0 - np.linalg.norm(q)) <= 1e-12:  # (also nan) MuJoCo's unit quaternions go in as they are,
+        q = quat_normalize(q)                      # so their matrices stay MuJoCo's own, bit for bit
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, xyzw_to_wxyz(q))
+    return out.reshape(3, 3)
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """3x3 rotation -> unit xyzw quaternion with w >= 0 (q and -q are the same rotation)."""
-    q = wxyz_to_xyzw(mat_to_quat(R))
-    return -q if q[3] < 0 else q
+    """3x3 rotation matrix (or its 9 entries, row-major) -> unit xyzw quaternion (MuJoCo's
+    mju_mat2Quat). The sign is MuJoCo's, w may be negative: q and -q are the same rotation, so
+    compare orientations with rotation_angle_deg. (A canonical sign would change the gripper_pose
+    the simulator reports, and with it the recorded demonstrations.)"""
+    out = np.zeros(4)
+    mujoco.mju_mat2Quat(out, np.ascontiguousarray(R, dtype=np.float64).reshape(9))
+    return wxyz_to_xyzw(out)
 
 
 def quat_to_axis_angle(q_xyzw: Sequence[float]) -> np.ndarray:
@@ -311,11 +314,13 @@ def _arm_xml() -> str:
         <site name="tcp" pos="0 0 {TCP_OFFSET}" size="0.004" rgba="1 0 0 0"/>
         <body name="finger_left" pos="0 0 0.07" gravcomp="1">
           <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_TRAVEL}" armature="0.01" damping="2"/>
-          <geom name="finger_left" type="box" size="0.012 0.005 0.035" pos="0 0.005 0.035" material="finger" friction="1.5" {GRIP_BITS}/>
+          <geom name="finger_left" type="box" size="0.012 0.005 0.035" pos="0 0.005 0.035" material="finger"
+                friction="1.5" {GRIP_BITS}/>
         </body>
         <body name="finger_right" pos="0 0 0.07" gravcomp="1">
           <joint name="finger_right" type="slide" axis="0 -1 0" range="0 {FINGER_TRAVEL}" armature="0.01" damping="2"/>
-          <geom name="finger_right" type="box" size="0.012 0.005 0.035" pos="0 -0.005 0.035" material="finger" friction="1.5" {GRIP_BITS}/>
+          <geom name="finger_right" type="box" size="0.012 0.005 0.035" pos="0 -0.005 0.035" material="finger"
+                friction="1.5" {GRIP_BITS}/>
         </body>
       </body>"""
     base = (f'<body name="base" quat="0 0 0 1"><geom type="cylinder" size="0.075 0.01" pos="0 0 0.01" '
@@ -353,7 +358,8 @@ def _scene_xml(task: "Task", height: int, width: int) -> str:
     <map znear="0.01" zfar="4"/><headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5"/></visual>
   <default><geom density="800" solref="0.004 1"/></default>
   <asset>
-    <texture name="floor" type="2d" builtin="checker" rgb1="0.25 0.27 0.3" rgb2="0.3 0.32 0.35" width="256" height="256"/>
+    <texture name="floor" type="2d" builtin="checker" rgb1="0.25 0.27 0.3" rgb2="0.3 0.32 0.35"
+             width="256" height="256"/>
     <material name="floor" texture="floor" texrepeat="8 8"/>
     <material name="table" rgba="0.72 0.6 0.45 1"/><material name="leg" rgba="0.3 0.25 0.2 1"/>
     <material name="link" rgba="0.7 0.78 0.85 1"/><material name="joint" rgba="0.25 0.3 0.38 1"/>
@@ -382,63 +388,52 @@ def image_hw(image_size: int | Sequence[int]) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Environment
+# Cameras: the observation images and point clouds
 # ----------------------------------------------------------------------------------------------
-class Env:
-    """One task scene with its own MjModel, MjData and GL context (see the module docstring)."""
+class Cameras:
+    """The scene's RGB-D cameras and their renderer: what the paper's Sec. 3 ("Problem Definition")
+    calls the observation o_t, RGB images I_t^k and point clouds P_t^k aligned with them pixel for
+    pixel, "obtained by projecting a single channel depth image ... in world coordinates using known
+    camera intrinsics and extrinsics" (K = 3 cameras: left shoulder, right shoulder, wrist).
 
-    RESET_OPTIONS = ("variation",)  # the keys env.reset(options=...) understands
+    It stands for RLBench's observation config (rlbench/observation_config.py: an ObservationConfig
+    with one CameraConfig per camera, each with its rgb / depth / point_cloud switches and
+    image_size, 128 x 128 by default as in the paper): here `names` (a tuple of CAMERAS), `height`,
+    `width` and `render_depth` (False: no depth and no point cloud). Conventions (OpenCV pinhole,
+    extrinsics camera-to-world, planar depth in metres): see the module docstring.
 
-    def __init__(self, task: "Task", image_size: int | Sequence[int] = 128,
-                 cameras: str | Sequence[str] = CAMERAS, render_depth: bool = True, record_dense: bool = False):
-        self.task, self.cameras = task, self._parse_cameras(cameras)
-        self.height, self.width = image_hw(image_size)
-        self.render_depth, self.record_dense = render_depth, record_dense
-        self.model = mujoco.MjModel.from_xml_string(_scene_xml(task, self.height, self.width))
-        self.data = mujoco.MjData(self.model)
-        self.ik_data = mujoco.MjData(self.model)
-        m = self.model
-        assert [m.joint(i).name for i in range(8)] == [*JOINT_NAMES, "finger_left", "finger_right"]
-        self.tcp_site = m.site("tcp").id
-        self.hand_body = m.body("hand").id
-        self.finger_geoms = (m.geom("finger_left").id, m.geom("finger_right").id)
-        self.weld_ids = {b: m.equality(f"grasp_{b}").id for b in task.graspables}
-        self.cam_ids = [m.camera(c).id for c in self.cameras]
-        self._clear_bodies = [m.body(b).id for b in ("link3", "link4", "link5", "link6", "hand")]
-        self.arm_lo = np.array([r[0] for r in JOINT_RANGE])
-        self.arm_hi = np.array([r[1] for r in JOINT_RANGE])
-        # Rendering: one GL context, one MjrContext, colour + depth read in one pass per camera.
-        self._gl = mujoco.GLContext(self.width, self.height)
+    One GL context and one MjrContext serve every camera; render(data) reads colour and depth in one
+    pass per camera. `intrinsics` (K,3,3) float32 are fixed; extrinsics are read from `data` at
+    every render (the wrist camera moves with the hand)."""
+
+    def __init__(self, model: mujoco.MjModel, names: tuple[str, ...], height: int, width: int,
+                 render_depth: bool = True):
+        self.model, self.names = model, names
+        self.height, self.width, self.render_depth = height, width, render_depth
+        self.cam_ids = [model.camera(c).id for c in names]
+        self._gl: mujoco.GLContext | None = mujoco.GLContext(width, height)
         self._gl.make_current()
-        self._ctx = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR  # 0 = far plane
-        self._scene = mujoco.MjvScene(m, maxgeom=2000)
+        self._scene = mujoco.MjvScene(model, maxgeom=2000)
         self._vopt = mujoco.MjvOption()
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
-        self._znear = m.vis.map.znear * m.stat.extent
-        self._zfar = m.vis.map.zfar * m.stat.extent
-        f = [0.5 * self.height / math.tan(math.radians(m.cam_fovy[c]) / 2) for c in self.cam_ids]
-        self.intrinsics = np.stack([np.array([[fk, 0, (self.width - 1) / 2], [0, fk, (self.height - 1) / 2],
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._znear = model.vis.map.znear * model.stat.extent
+        self._zfar = model.vis.map.zfar * model.stat.extent
+        f = [0.5 * height / math.tan(math.radians(model.cam_fovy[c]) / 2) for c in self.cam_ids]
+        self.intrinsics = np.stack([np.array([[fk, 0, (width - 1) / 2], [0, fk, (height - 1) / 2],
                                               [0, 0, 1]]) for fk in f]).astype(np.float32)  # (K,3,3)
-        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))  # (H,W) each
-        self._rays = np.stack([np.stack([(u - (self.width - 1) / 2) / fk, (v - (self.height - 1) / 2) / fk,
+        u, v = np.meshgrid(np.arange(width), np.arange(height))  # (H,W) each
+        self._rays = np.stack([np.stack([(u - (width - 1) / 2) / fk, (v - (height - 1) / 2) / fk,
                                          np.ones_like(u, float)], -1) for fk in f])  # (K,H,W,3)
-        self._rgb_buf = np.empty((self.height, self.width, 3), np.uint8)
-        self._depth_buf = np.empty((self.height, self.width), np.float32)
-        self.home_q = _home_q(self)
-        self.rng = np.random.default_rng()
-        self.task_state: dict[str, Any] = {}
-        self.spec: dict = {}
-        self.variation_id: int | None = None
-        self._steps, self._done, self._gripper_cmd = 0, True, 1.0
-        self._held: str | None = None
-        self._dense: dict[str, list] | None = None
+        self._rgb_buf = np.empty((height, width, 3), np.uint8)
+        self._depth_buf = np.empty((height, width), np.float32)
 
     @staticmethod
-    def _parse_cameras(cameras: str | Sequence[str]) -> tuple[str, ...]:
+    def parse_names(cameras: str | Sequence[str]) -> tuple[str, ...]:
         """The camera argument as a tuple of names of CAMERAS: a string is one camera's name."""
         if isinstance(cameras, str):
             if cameras in CAMERAS:
@@ -458,6 +453,212 @@ class Env:
         if twice:
             raise ValueError(f"cameras={names!r} names {twice} more than once; name each camera once")
         return names
+
+    def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
+        """Every camera's view of the state in `data`: rgb (K,H,W,3) uint8, intrinsics (K,3,3) and
+        extrinsics (K,4,4) float32 and, with render_depth, depth (K,H,W) and pcd (K,H,W,3) float32
+        (world frame). Runs mj_kinematics and mj_camlight on `data` first."""
+        if self._gl is None:
+            raise RuntimeError("env is closed")
+        m, d = self.model, data
+        K, H, W = len(self.names), self.height, self.width
+        rgb = np.empty((K, H, W, 3), np.uint8)
+        depth = np.empty((K, H, W), np.float32)
+        extr = np.zeros((K, 4, 4), np.float64)
+        # Refresh positions from qpos so that what is rendered does not depend on record_dense.
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        self._gl.make_current()
+        # The scene (and so its headlight) is built once, from the first camera: every view is lit
+        # as from that camera (a known quirk, kept: changing it would change every rendered image).
+        self._cam.fixedcamid = self.cam_ids[0]
+        mujoco.mjv_updateScene(m, d, self._vopt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        for k, cid in enumerate(self.cam_ids):
+            self._cam.fixedcamid = cid
+            mujoco.mjv_updateCamera(m, d, self._cam, self._scene)
+            mujoco.mjr_render(self._rect, self._scene, self._ctx)
+            mujoco.mjr_readPixels(self._rgb_buf, self._depth_buf if self.render_depth else None,
+                                  self._rect, self._ctx)  # one render pass: both buffers
+            rgb[k] = self._rgb_buf[::-1]  # OpenGL rows start at the bottom
+            depth[k] = self._depth_buf[::-1]
+            extr[k, :3, :3] = d.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])  # MuJoCo -> OpenCV axes
+            extr[k, :3, 3] = d.cam_xpos[cid]
+            extr[k, 3, 3] = 1.0
+        views = {"rgb": rgb, "intrinsics": self.intrinsics.copy(), "extrinsics": extr.astype(np.float32)}
+        if self.render_depth:
+            n, f = self._znear, self._zfar
+            z = (n * f) / (depth.astype(np.float64) * (f - n) + n)  # reversed-Z buffer -> metres (K,H,W)
+            cam_pts = self._rays * z[..., None]  # (K,H,W,3) camera frame, OpenCV axes
+            pcd = np.einsum("kij,khwj->khwi", extr[:, :3, :3], cam_pts) + extr[:, None, None, :3, 3]
+            views["depth"] = z.astype(np.float32)
+            views["pcd"] = pcd.astype(np.float32)  # (K,H,W,3) world frame
+        return views
+
+    def close(self) -> None:
+        """Free the GL context; a second call does nothing, and render() raises afterwards."""
+        if getattr(self, "_gl", None) is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+# ----------------------------------------------------------------------------------------------
+# Arm kinematics: FK, IK, path check, home configuration
+# ----------------------------------------------------------------------------------------------
+class ArmKinematics:
+    """The UR5 arm's kinematics on the scene's MjModel: the TCP pose of joint angles (fk) and of the
+    simulated arm now (tcp_pose), damped-least-squares inverse kinematics with random restarts
+    (solve_ik), the only collision check of our "planner" (path_clear) and the home configuration
+    (home_q, (6,)). Poses are world frame, quaternions xyzw (see "Rotation helpers").
+
+    It stands for what executes a macro-step's arm pose in RLBench: the paper (Sec. 3) uses "an
+    inverse-kinematics based controller to find a trajectory between macro-steps" ("the execution of
+    an action is achieved by a motion planner in RLBench"), RLBench's EndEffectorPoseViaPlanning arm
+    action mode (rlbench/action_modes/arm_action_modes.py: a gripper pose -> IK -> planned joint
+    path), retried with different seeds up to 10 times (appendix C, "Motion Planner"). Here the plan
+    is IK only, without collision avoidance (see "Deviations from the paper"); Env._execute follows
+    the solution with a minimum-jerk joint path. fk, solve_ik and path_clear work on a private
+    MjData (ik_data): the simulation is untouched."""
+
+    _home: dict[str, np.ndarray] = {}  # the home configuration, solved once per process (every scene has the same arm)
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData):
+        self.model, self.data = model, data
+        self.ik_data = mujoco.MjData(model)
+        self.tcp_site = model.site("tcp").id
+        self._clear_bodies = [model.body(b).id for b in ("link3", "link4", "link5", "link6", "hand")]
+        self.lo = np.array([r[0] for r in JOINT_RANGE])
+        self.hi = np.array([r[1] for r in JOINT_RANGE])
+        self.home_q = self._home_configuration()
+
+    def tcp_pose(self) -> np.ndarray:
+        """(7,) TCP xyz + xyzw quaternion of the simulated arm (data, as of its last kinematics pass)."""
+        return np.concatenate([self.data.site_xpos[self.tcp_site], matrix_to_quat(self.data.site_xmat[self.tcp_site])])
+
+    def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TCP position (3,) and xyzw quaternion (4,) for arm joints q (6,)."""
+        self.ik_data.qpos[:6] = q
+        mujoco.mj_kinematics(self.model, self.ik_data)
+        return self.ik_data.site_xpos[self.tcp_site].copy(), matrix_to_quat(self.ik_data.site_xmat[self.tcp_site])
+
+    def path_clear(self, q0: np.ndarray, q1: np.ndarray, n: int = 8) -> bool:
+        """The straight joint-space path q0 -> q1 keeps the elbow, wrists and hand above the table
+        and the TCP at most 1 cm into it (the only collision check of our "planner")."""
+        for s in np.linspace(0, 1, n + 1)[1:]:
+            p, _ = self.fk(q0 + s * (q1 - q0))
+            if p[2] < -0.01 or self.ik_data.xpos[self._clear_bodies, 2].min() < 0.03:
+                return False
+        return True
+
+    def solve_ik(self, pos: np.ndarray, quat_xyzw: np.ndarray, q_init: np.ndarray,
+                 rng: np.random.Generator | None = None, restarts: int = IK_RESTARTS, iters: int = 80,
+                 check_path: bool = True) -> np.ndarray | None:
+        """Arm joints (6,) putting the TCP at pos with orientation quat_xyzw (unit), or None.
+        Damped least squares on the TCP site from q_init, then up to `restarts` random seeds drawn
+        from rng (Env passes its episode rng; appendix C: the planner is retried up to 10 times). A
+        seed is abandoned when its error stops decreasing; a solution whose path from q_init dips
+        into the table (path_clear) is rejected like a failed plan."""
+        if restarts > 0 and rng is None:
+            raise ValueError("solve_ik: restarts > 0 draw their seeds from rng; pass one")
+        target = xyzw_to_wxyz(quat_xyzw)
+        d = self.ik_data
+        d.qpos[:] = self.data.qpos
+        A, x = np.zeros((6, 6)), np.zeros(6)
+        for attempt in range(restarts + 1):
+            q = q_init.copy() if attempt == 0 else rng.uniform(self.lo, self.hi)
+            best, since_best = np.inf, 0
+            for _ in range(iters):
+                p, quat = self.fk(q)
+                err = np.concatenate([pos - p, self._rotation_error(target, xyzw_to_wxyz(quat))])  # (6,) [pos; rot]
+                e_pos, e_rot = math.sqrt(err[:3] @ err[:3]), math.sqrt(err[3:] @ err[3:])
+                if e_pos < IK_TOL_POS and e_rot < IK_TOL_ROT:
+                    if not check_path or self.path_clear(q_init, q):
+                        return q
+                    break
+                total = e_pos + 0.1 * e_rot
+                best, since_best = (total, 0) if total < 0.99 * best else (best, since_best + 1)
+                if since_best > 8:
+                    break  # stalled (unreachable from this seed)
+                axes, r = d.xaxis[:6], p - d.xanchor[:6]  # (6,3) world joint axes, anchor -> TCP
+                cross = axes[:, [1, 2, 0]] * r[:, [2, 0, 1]] - axes[:, [2, 0, 1]] * r[:, [1, 2, 0]]  # (6,3)
+                jac = np.concatenate([cross.T, axes.T])  # (6,6) [J_pos; J_rot]
+                A[:] = jac @ jac.T + 0.05 ** 2 * np.eye(6)
+                mujoco.mju_cholFactor(A, 0.0)
+                mujoco.mju_cholSolve(x, A, err)
+                q = np.clip(q + np.clip(jac.T @ x, -0.5, 0.5), self.lo, self.hi)
+        return None
+
+    @staticmethod
+    def _rotation_error(q_target: np.ndarray, q_current: np.ndarray) -> np.ndarray:
+        """World-frame rotation vector taking q_current to q_target (both wxyz, as quat_mul takes
+        them); the same for q and -q."""
+        conj = q_current * np.array([1, -1, -1, -1])
+        e = quat_mul(q_target, conj)
+        if e[0] < 0:
+            e = -e
+        s = np.linalg.norm(e[1:])
+        return np.zeros(3) if s < 1e-12 else e[1:] * (2 * math.atan2(s, e[0]) / s)
+
+    def _home_configuration(self) -> np.ndarray:
+        """Joint configuration with the TCP at HOME_TCP pointing down (elbow up), solved once."""
+        if "q" not in self._home:
+            seed = np.array([0.0, -1.3, 1.6, -1.87, -1.57, 0.0])
+            q = self.solve_ik(HOME_TCP, DOWN_QUAT, seed, restarts=0, iters=200, check_path=False)
+            if q is None:
+                raise RuntimeError("home pose IK did not converge")
+            self._home["q"] = q
+        return self._home["q"].copy()
+
+
+# ----------------------------------------------------------------------------------------------
+# Environment: the episode loop
+# ----------------------------------------------------------------------------------------------
+class Env:
+    """One task scene (its own MjModel, MjData and GL context) and its episode loop, gym-like:
+    reset(seed, options) -> (obs, info); step(action) -> (obs, reward, terminated, truncated, info);
+    privileged() -> ground truth for scripted experts. See the module docstring for the contract.
+
+    It stands for RLBench's Environment / TaskEnvironment (rlbench/environment.py,
+    rlbench/task_environment.py: reset() -> descriptions, obs; step(action) -> obs, reward,
+    terminate) with the action mode MoveArmThenGripper(EndEffectorPoseViaPlanning(), Discrete())
+    (rlbench/action_modes/action_mode.py): the paper's macro-step action (Sec. 3: gripper pose + open
+    or closed) first moves the arm (`arm`, ArmKinematics), then the gripper, with the grasp rule of
+    Sec. 3; the observation comes from `cameras` (Cameras) plus the robot's state.
+
+    Public parts: model, data (MuJoCo), task (Task), cameras (Cameras: names, intrinsics, ...), arm
+    (ArmKinematics: fk, solve_ik, path_clear, home_q, tcp_pose), rng (the episode rng, reseeded by
+    reset(seed=...)), task_state, spec, variation_id, held."""
+
+    RESET_OPTIONS = ("variation",)  # the keys env.reset(options=...) understands
+
+    def __init__(self, task: "Task", image_size: int | Sequence[int] = 128,
+                 cameras: str | Sequence[str] = CAMERAS, render_depth: bool = True, record_dense: bool = False):
+        names = Cameras.parse_names(cameras)  # argument errors before any GL context
+        height, width = image_hw(image_size)
+        self.task, self.record_dense = task, record_dense
+        self.model = mujoco.MjModel.from_xml_string(_scene_xml(task, height, width))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        assert [m.joint(i).name for i in range(8)] == [*JOINT_NAMES, "finger_left", "finger_right"]
+        self.hand_body = m.body("hand").id
+        self.finger_geoms = (m.geom("finger_left").id, m.geom("finger_right").id)
+        self.weld_ids = {b: m.equality(f"grasp_{b}").id for b in task.graspables}
+        self.arm = ArmKinematics(m, self.data)
+        self.cameras = Cameras(m, names, height, width, render_depth)
+        self.rng = np.random.default_rng()
+        self.task_state: dict[str, Any] = {}
+        self.spec: dict = {}
+        self.variation_id: int | None = None
+        self._steps, self._done, self._gripper_cmd = 0, True, 1.0
+        self._held: str | None = None
+        self._dense: dict[str, list] | None = None
 
     @staticmethod
     def _parse_action(action: Any) -> tuple[np.ndarray | None, str]:
@@ -505,15 +706,9 @@ class Env:
         b = self.data.body(body)
         return b.xpos.copy(), b.xquat.copy()
 
-    def tcp_pose(self) -> np.ndarray:
-        """(7,) TCP xyz + xyzw quaternion."""
-        q = mat_to_quat(self.data.site_xmat[self.tcp_site])
-        return np.concatenate([self.data.site_xpos[self.tcp_site], wxyz_to_xyzw(q)])
-
     @property
     def held(self) -> str | None:
         return self._held
-
     # --- episode API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         """New episode. options: {"variation": id or spec dict} (RESET_OPTIONS); an unknown key or a
@@ -535,7 +730,7 @@ class Env:
         mujoco.mj_resetData(m, d)
         d.eq_active[:] = 0
         self._held, self._gripper_cmd, self._dense = None, 1.0, None
-        d.qpos[:6] = d.ctrl[:6] = self.home_q
+        d.qpos[:6] = d.ctrl[:6] = self.arm.home_q
         d.qpos[6:8] = d.ctrl[6:8] = FINGER_TRAVEL
         self.task_state = {}
         self.task.reset(self, self.rng, self.spec)
@@ -567,22 +762,14 @@ class Env:
         """Ground truth for scripted experts: the task's dict (see each Task.privileged) plus
         tcp_pose (7,), gripper_open, joint_positions (6,), held (body name or None)."""
         out = self.task.privileged(self)
-        out.update(tcp_pose=self.tcp_pose(), gripper_open=self._gripper_cmd,
+        out.update(tcp_pose=self.arm.tcp_pose(), gripper_open=self._gripper_cmd,
                    joint_positions=self.data.qpos[:6].copy(), held=self._held)
         return out
 
     def close(self) -> None:
-        if getattr(self, "_gl", None) is not None:
-            self._gl.make_current()
-            self._ctx.free()
-            self._gl.free()
-            self._gl = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
+        """Free the cameras' GL context (idempotent); the env cannot observe afterwards."""
+        if getattr(self, "cameras", None) is not None:
+            self.cameras.close()
 
     def _info(self, success: bool, failure: str | None) -> dict:
         info = {"instructions": self.task.instructions(self.spec), "success": bool(success), "failure": failure,
@@ -594,90 +781,15 @@ class Env:
 
     # --- observation -----------------------------------------------------------------------
     def _observe(self) -> dict:
-        m, d = self.model, self.data
-        K, H, W = len(self.cameras), self.height, self.width
-        rgb = np.empty((K, H, W, 3), np.uint8)
-        depth = np.empty((K, H, W), np.float32)
-        extr = np.zeros((K, 4, 4), np.float64)
-        if self._gl is None:
-            raise RuntimeError("env is closed")
-        # Refresh positions from qpos so that what is rendered does not depend on record_dense.
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_camlight(m, d)
-        self._gl.make_current()
-        self._cam.fixedcamid = self.cam_ids[0]
-        mujoco.mjv_updateScene(m, d, self._vopt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
-        for k, cid in enumerate(self.cam_ids):
-            self._cam.fixedcamid = cid
-            mujoco.mjv_updateCamera(m, d, self._cam, self._scene)
-            mujoco.mjr_render(self._rect, self._scene, self._ctx)
-            mujoco.mjr_readPixels(self._rgb_buf, self._depth_buf if self.render_depth else None,
-                                  self._rect, self._ctx)  # one render pass: both buffers
-            rgb[k] = self._rgb_buf[::-1]  # OpenGL rows start at the bottom
-            depth[k] = self._depth_buf[::-1]
-            extr[k, :3, :3] = d.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])  # MuJoCo -> OpenCV axes
-            extr[k, :3, 3] = d.cam_xpos[cid]
-            extr[k, 3, 3] = 1.0
-        obs = {"rgb": rgb, "gripper_pose": self.tcp_pose().astype(np.float32),
-               "gripper_open": np.float32(self._gripper_cmd), "intrinsics": self.intrinsics.copy(),
-               "extrinsics": extr.astype(np.float32), "joint_positions": d.qpos[:6].astype(np.float32)}
-        if self.render_depth:
-            n, f = self._znear, self._zfar
-            z = (n * f) / (depth.astype(np.float64) * (f - n) + n)  # reversed-Z buffer -> metres (K,H,W)
-            cam_pts = self._rays * z[..., None]  # (K,H,W,3) camera frame, OpenCV axes
-            pcd = np.einsum("kij,khwj->khwi", extr[:, :3, :3], cam_pts) + extr[:, None, None, :3, 3]
-            obs["depth"] = z.astype(np.float32)
-            obs["pcd"] = pcd.astype(np.float32)  # (K,H,W,3) world frame
+        """The observation: the cameras' views (Cameras.render) and the robot's state, in the
+        order of the module docstring's API."""
+        views = self.cameras.render(self.data)  # refreshes the kinematics that tcp_pose reads
+        obs = {"rgb": views["rgb"], "gripper_pose": self.arm.tcp_pose().astype(np.float32),
+               "gripper_open": np.float32(self._gripper_cmd), "intrinsics": views["intrinsics"],
+               "extrinsics": views["extrinsics"], "joint_positions": self.data.qpos[:6].astype(np.float32)}
+        if "depth" in views:
+            obs["depth"], obs["pcd"] = views["depth"], views["pcd"]
         return obs
-
-    # --- inverse kinematics ----------------------------------------------------------------
-    def _tcp_fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """TCP position and wxyz quaternion for arm joints q (on ik_data; the simulation is untouched)."""
-        self.ik_data.qpos[:6] = q
-        mujoco.mj_kinematics(self.model, self.ik_data)
-        return self.ik_data.site_xpos[self.tcp_site].copy(), mat_to_quat(self.ik_data.site_xmat[self.tcp_site])
-
-    def path_clear(self, q0: np.ndarray, q1: np.ndarray, n: int = 8) -> bool:
-        """The straight joint-space path q0 -> q1 keeps the elbow, wrists and hand above the table
-        and the TCP at most 1 cm into it (the only collision check of our "planner")."""
-        for s in np.linspace(0, 1, n + 1)[1:]:
-            p, _ = self._tcp_fk(q0 + s * (q1 - q0))
-            if p[2] < -0.01 or self.ik_data.xpos[self._clear_bodies, 2].min() < 0.03:
-                return False
-        return True
-
-    def solve_ik(self, pos: np.ndarray, quat_wxyz: np.ndarray, q_init: np.ndarray,
-                 restarts: int = IK_RESTARTS, iters: int = 80, check_path: bool = True) -> np.ndarray | None:
-        """Damped least squares on the TCP site from q_init, then up to `restarts` random seeds drawn
-        from the env rng (appendix C: the planner is retried up to 10 times). A seed is abandoned
-        when its error stops decreasing; a solution whose path from q_init dips into the table
-        (path_clear) is rejected like a failed plan."""
-        d = self.ik_data
-        d.qpos[:] = self.data.qpos
-        A, x = np.zeros((6, 6)), np.zeros(6)
-        for attempt in range(restarts + 1):
-            q = q_init.copy() if attempt == 0 else self.rng.uniform(self.arm_lo, self.arm_hi)
-            best, since_best = np.inf, 0
-            for _ in range(iters):
-                p, quat = self._tcp_fk(q)
-                err = np.concatenate([pos - p, rotation_error(quat_wxyz, quat)])  # (6,) [position; rotation]
-                e_pos, e_rot = math.sqrt(err[:3] @ err[:3]), math.sqrt(err[3:] @ err[3:])
-                if e_pos < IK_TOL_POS and e_rot < IK_TOL_ROT:
-                    if not check_path or self.path_clear(q_init, q):
-                        return q
-                    break
-                total = e_pos + 0.1 * e_rot
-                best, since_best = (total, 0) if total < 0.99 * best else (best, since_best + 1)
-                if since_best > 8:
-                    break  # stalled (unreachable from this seed)
-                axes, r = d.xaxis[:6], p - d.xanchor[:6]  # (6,3) world joint axes, anchor -> TCP
-                cross = axes[:, [1, 2, 0]] * r[:, [2, 0, 1]] - axes[:, [2, 0, 1]] * r[:, [1, 2, 0]]  # (6,3)
-                jac = np.concatenate([cross.T, axes.T])  # (6,6) [J_pos; J_rot]
-                A[:] = jac @ jac.T + 0.05 ** 2 * np.eye(6)
-                mujoco.mju_cholFactor(A, 0.0)
-                mujoco.mju_cholSolve(x, A, err)
-                q = np.clip(q + np.clip(jac.T @ x, -0.5, 0.5), self.arm_lo, self.arm_hi)
-        return None
 
     # --- macro-step execution (move arm, then gripper) -------------------------------------
     def _execute(self, a: np.ndarray | None) -> str | None:
@@ -687,10 +799,10 @@ class Env:
             if self.record_dense else None
         if a is None:
             return "invalid_action"
-        pos, quat = a[:3], xyzw_to_wxyz(a[3:7])  # a unit quaternion already
+        pos = a[:3]  # a[3:7]: a unit quaternion already
         if np.any(pos < WORKSPACE[0]) or np.any(pos > WORKSPACE[1]):
             return "unreachable"
-        q_goal = self.solve_ik(pos, quat, self.data.ctrl[:6].copy())
+        q_goal = self.arm.solve_ik(pos, a[3:7], self.data.ctrl[:6].copy(), self.rng)
         if q_goal is None:
             return "ik_failed"
         # Joint-space minimum-jerk path, simulated tick by tick (the arm can push objects).
@@ -732,7 +844,7 @@ class Env:
                 self._dense["joint_velocities"].append(d.qvel[:6].copy())
                 self._dense["joint_positions"].append(d.qpos[:6].copy())
                 self._dense["gripper_open"].append(self._gripper_cmd)
-                self._dense["gripper_pose"].append(self.tcp_pose())
+                self._dense["gripper_pose"].append(self.arm.tcp_pose())
         return self.task_state.get("failure")
 
     def _grasp(self) -> None:
@@ -754,20 +866,6 @@ class Env:
                 d.eq_active[eq] = 1
                 self._held = name
                 return
-
-
-_HOME_Q_CACHE: dict[str, np.ndarray] = {}
-
-
-def _home_q(env: Env) -> np.ndarray:
-    """Joint configuration with the TCP at HOME_TCP pointing down (elbow up), solved once."""
-    if "q" not in _HOME_Q_CACHE:
-        seed = np.array([0.0, -1.3, 1.6, -1.87, -1.57, 0.0])
-        q = env.solve_ik(HOME_TCP, xyzw_to_wxyz(DOWN_QUAT), seed, restarts=0, iters=200, check_path=False)
-        if q is None:
-            raise RuntimeError("home pose IK did not converge")
-        _HOME_Q_CACHE["q"] = q
-    return _HOME_Q_CACHE["q"].copy()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -812,11 +910,16 @@ class Task(abc.ABC):
 
         class PickAndLift(Task):
             name, category, max_steps, graspables = "pick_and_lift", "rotation_invariant", 6, ("cube",)
-            def xml(self): return f'<body name="cube"><joint name="cube" type="free"/><geom name="cube" type="box" size=".025 .025 .025" {OBJ_BITS}/></body>'
-            def reset(self, env, rng, spec): env.set_free_pose("cube", [*_sample_xy(rng, 1, 0)[0], .025]); env.set_colour(["cube"], "red")
+            def xml(self):
+                return ('<body name="cube"><joint name="cube" type="free"/>'
+                        f'<geom name="cube" type="box" size=".025 .025 .025" {OBJ_BITS}/></body>')
+            def reset(self, env, rng, spec):
+                env.set_free_pose("cube", [*_sample_xy(rng, 1, 0)[0], .025])
+                env.set_colour(["cube"], "red")
             def success(self, env): return env.held == "cube" and env.body_pose("cube")[0][2] > 0.2
             def privileged(self, env): return {"cube": {"pos": env.body_pose("cube")[0], "size": .05}}
-            def templates(self, colours): return ["pick up the red cube", "lift the red block", "grasp the red cube and lift it"]
+            def templates(self, colours):
+                return ["pick up the red cube", "lift the red block", "grasp the red cube and lift it"]
 
     Multi-variation colour tasks derive from ColourSequenceTask (variations, split, spec parsing).
     """
@@ -853,7 +956,8 @@ class Task(abc.ABC):
             spec = self.parse_spec(v)
             return (specs.index(spec) if spec in specs else None), spec
         if isinstance(v, (bool, float)) or not isinstance(v, (int, np.integer)) or not 0 <= v < len(specs):
-            raise ValueError(f"variation {v!r} of task {self.name!r}: expected an id in [0, {len(specs)}) or a spec dict")
+            raise ValueError(f"variation {v!r} of task {self.name!r}: expected an id in [0, {len(specs)}) "
+                             "or a spec dict")
         return int(v), specs[int(v)]
 
     def instructions(self, spec: dict, kind: str = "synthetic") -> list[str]:
@@ -950,7 +1054,8 @@ class _ButtonsBase(Task):
     <body name="button{i}" pos="0.5 {0.2 * i} 0">
       <geom name="button{i}_base" type="cylinder" size="0.03 0.0075" pos="0 0 0.0075" {OBJ_BITS}/>
       <body name="button{i}_cap" pos="0 0 {BUTTON_TOP - 0.006}" gravcomp="1">
-        <joint name="button{i}" type="slide" axis="0 0 1" range="{-BUTTON_TRAVEL} 0" stiffness="300" springref="0" damping="3"/>
+        <joint name="button{i}" type="slide" axis="0 0 1" range="{-BUTTON_TRAVEL} 0" stiffness="300" springref="0"
+               damping="3"/>
         <geom name="button{i}_cap" type="cylinder" size="{BUTTON_RADIUS} 0.006" mass="0.02" {OBJ_BITS}/>
       </body>
     </body>""" for i in range(self.n_buttons))
@@ -1051,7 +1156,8 @@ class ReachTarget(Task):
     balls = ("target", "distractor0", "distractor1")
 
     def xml(self):
-        return "".join(f'<body name="{b}" pos="0.5 0 0.2"><geom name="{b}" type="sphere" size="{self.radius}" {VISUAL}/></body>'
+        return "".join(f'<body name="{b}" pos="0.5 0 0.2">'
+                       f'<geom name="{b}" type="sphere" size="{self.radius}" {VISUAL}/></body>'
                        for b in self.balls)
 
     def reset(self, env, rng, spec):
@@ -1066,7 +1172,8 @@ class ReachTarget(Task):
         env.task_state["colours"] = colours
 
     def success(self, env):
-        return bool(np.linalg.norm(env.data.site_xpos[env.tcp_site] - env.model.body("target").pos) < self.success_dist)
+        tcp = env.data.site_xpos[env.arm.tcp_site]
+        return bool(np.linalg.norm(tcp - env.model.body("target").pos) < self.success_dist)
 
     def privileged(self, env):
         balls = [{"pos": env.model.body(b).pos.copy(), "radius": self.radius, "colour": c}
@@ -1100,7 +1207,8 @@ class Tower(ColourSequenceTask):
         cubes = "".join(f"""
     <body name="block{i}" pos="0.5 {0.1 * i} {CUBE_SIZE / 2}">
       <joint name="block{i}" type="free"/>
-      <geom name="block{i}" type="box" size="{CUBE_SIZE / 2} {CUBE_SIZE / 2} {CUBE_SIZE / 2}" friction="1 0.01 0.001" {OBJ_BITS}/>
+      <geom name="block{i}" type="box" size="{CUBE_SIZE / 2} {CUBE_SIZE / 2} {CUBE_SIZE / 2}" friction="1 0.01 0.001"
+            {OBJ_BITS}/>
     </body>""" for i in range(3))
         h = self.target_size / 2
         return cubes + (f'<body name="tower_target" pos="0.5 -0.2 0"><geom name="tower_target" type="box" '
@@ -1156,7 +1264,8 @@ class Tower(ColourSequenceTask):
         cube_s = "block" if n == 1 else "blocks"
         step = "stack the %s block." % colours[0]
         if n > 1:
-            step += " stack the %s block on top of it" % colours[1] + (", then add the %s cube." % colours[2] if n > 2 else ".")
+            step += (" stack the %s block on top of it" % colours[1]
+                     + (", then add the %s cube." % colours[2] if n > 2 else "."))
         return ["stack the %s %s" % (", ".join(colours), cube_s), step,
                 "place the %s cube on the target" % colours[0]
                 + "".join(", then put the %s cube on top of it" % c for c in colours[1:])]
@@ -1254,9 +1363,10 @@ CUP_RADIUS, CUP_HEIGHT, CUP_WALL = 0.04, 0.09, 0.006  # outer radius, height, wa
 
 class PickUpCup(Task):
     """pick_up_cup (multimodal): a red cup and a cup of another random colour (8 cm wide, 9 cm tall:
-    a tube of 12 wall boxes on a bottom disc, which alone touches the table). Success when the red cup is held with its bottom
-    more than 10 cm above the table. It can be grasped around its body (the cup fits the 11 cm
-    opening) or by its rim (one finger inside, one outside): several ways to solve it.
+    a tube of 12 wall boxes on a bottom disc, which alone touches the table). Success when the red
+    cup is held with its bottom more than 10 cm above the table. It can be grasped around its body
+    (the cup fits the 11 cm opening) or by its rim (one finger inside, one outside): several ways
+    to solve it.
     privileged(): cups [{colour, pos (bottom centre), quat (xyzw), radius (outer), height, wall}]
     (cups[0] is the red one)."""
     name, category, max_steps = "pick_up_cup", "multimodal", 8
@@ -1439,12 +1549,12 @@ class _SafeBase(Task):
 
     def to_world(self, env, local) -> np.ndarray:
         b = env.model.body("safe")
-        return b.pos + quat_to_mat(b.quat) @ np.asarray(local, np.float64)
+        return b.pos + quat_to_matrix(wxyz_to_xyzw(b.quat)) @ np.asarray(local, np.float64)
 
     def inside(self, env, point) -> bool:
         """A world point lies within the safe's outer box."""
         b = env.model.body("safe")
-        local = quat_to_mat(b.quat).T @ (np.asarray(point) - b.pos)
+        local = quat_to_matrix(wxyz_to_xyzw(b.quat)).T @ (np.asarray(point) - b.pos)
         return bool(abs(local[0]) < SAFE[0] and abs(local[1]) < SAFE[1] and -0.01 < local[2] < SAFE[2])
 
     def money_corners(self, env) -> np.ndarray:
@@ -1454,8 +1564,9 @@ class _SafeBase(Task):
 
     def privileged(self, env):
         b = env.model.body("safe")
-        safe = {"pos": b.pos.copy(), "quat": wxyz_to_xyzw(b.quat), "size": np.array(SAFE), "shelf_z": SAFE_SHELF,
-                "front": self.to_world(env, [-SAFE[0], 0, SAFE_SHELF]), "axis": quat_to_mat(b.quat)[:, 0].copy()}
+        safe_quat = wxyz_to_xyzw(b.quat)
+        safe = {"pos": b.pos.copy(), "quat": safe_quat, "size": np.array(SAFE), "shelf_z": SAFE_SHELF,
+                "front": self.to_world(env, [-SAFE[0], 0, SAFE_SHELF]), "axis": quat_to_matrix(safe_quat)[:, 0].copy()}
         return {"money": {**_free(env, "money"), "size": np.array(MONEY)}, "safe": safe}
 
 
@@ -1534,7 +1645,7 @@ class StackWine(Task):
 
     def xml(self):
         glass = (0.1, 0.35, 0.15, 1)
-        bottle = (f'<body name="bottle" pos="0.5 0 0"><joint name="bottle" type="free"/>'
+        bottle = ('<body name="bottle" pos="0.5 0 0"><joint name="bottle" type="free"/>'
                   + _g("cylinder", (BOTTLE_R, BOTTLE_BODY_H / 2), (0, 0, BOTTLE_BODY_H / 2), "bottle_body", rgba=glass)
                   + _g("cylinder", (0.02, 0.01), (0, 0, BOTTLE_BODY_H + 0.01), "bottle_shoulder", rgba=glass)
                   + _g("cylinder", (NECK_R, (NECK_Z[1] - NECK_Z[0]) / 2), (0, 0, sum(NECK_Z) / 2), "bottle_neck",
@@ -1884,6 +1995,11 @@ def atomic_write(path: str | Path, write: Callable[[Path], object]) -> None:
             os.close(fd)
 
 
+def write_text(path: str | Path, text: str) -> None:
+    """`text` as UTF-8 (newlines as given), written with atomic_write."""
+    atomic_write(path, lambda p: p.write_bytes(text.encode("utf-8")))
+
+
 def write_json(path: str | Path, obj: Any) -> None:
     """`obj` as indented JSON (one trailing newline), written with atomic_write."""
     atomic_write(path, lambda p: p.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n"))
@@ -1902,6 +2018,90 @@ def save_views(obs: dict, path: str) -> None:
         g = np.concatenate(list(g), axis=1)  # (H, K*W)
         rows.append(np.repeat(g[..., None], 3, axis=-1))
     atomic_write(path, lambda p: Image.fromarray(np.concatenate(rows, axis=0)).save(p, format="PNG"))
+
+
+# ----------------------------------------------------------------------------------------------
+# Every program's command line (sim, demos, model, evaluate, train, robot): one mechanism, here
+# because sim.py is the bottom of the dependency order
+# ----------------------------------------------------------------------------------------------
+# User errors (a bad option value, a missing or damaged file, CLIP that cannot be loaded, a dead demo
+# worker) end in one line "PROG: error: ..." on stderr and exit status 2, argparse's status for usage
+# errors; --debug shows the traceback instead.
+USER_ERROR_STATUS = 2
+USER_ERRORS = (ValueError, OSError, RuntimeError)  # RuntimeError: CheckpointError, EncoderUnavailable, demos' workers
+
+
+def one_line(message: object) -> str:
+    """A (possibly multi-line) message on one line, its lines joined by '; '."""
+    return "; ".join(s.strip() for s in str(message).splitlines() if s.strip())
+
+
+def fail(prog: str, message: object) -> NoReturn:
+    """Print 'PROG: error: MESSAGE' (one line) to stderr and exit with USER_ERROR_STATUS. The
+    SystemExit's str() is that line, as SystemExit(message) would print it."""
+    line = f"{prog}: error: {one_line(message)}"
+    print(line, file=sys.stderr, flush=True)
+    exc = SystemExit(line)
+    exc.code = USER_ERROR_STATUS  # the interpreter exits with .code; str(exc) stays the line
+    raise exc
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _tyro_error_line(box: str) -> str:
+    """tyro's framed error message ("Value error", "Unrecognized options" ...) as one line: the text
+    between the frame's title and its first rule (else the title), without the frame and the help
+    it repeats. tyro draws the frame in box-drawing or ASCII characters, depending on the terminal."""
+    frame = "│|╭╮╰╯─-+ \t"
+    lines = [_ANSI.sub("", raw).strip(frame) for raw in box.splitlines()]
+    lines = lines[next((i for i, t in enumerate(lines) if t), len(lines)):]  # from the title on
+    title, body = (lines[0] if lines else ""), []
+    for text in lines[1:]:
+        if not text or text.startswith("For full helptext"):  # a rule (or the help pointer)
+            if body:
+                break
+        else:
+            body.append(text)
+    return " ".join(body) or title or "invalid command line"
+
+
+def option_value(argv: Sequence[str], flag: str) -> str | None:
+    """The value given to `flag` (`--flag V` or `--flag=V`) on a command line, for the options that
+    are read before the full parse because they decide the other options' defaults (a preset)."""
+    for i, a in enumerate(argv):
+        if a == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith(flag + "="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def parse_cli(cls: type[_C], argv: Sequence[str] | None, prog: str, description: str,
+              default: _C | None = None) -> tuple[_C, bool]:
+    """The command line of a program as an instance of its config dataclass `cls`: tyro builds one
+    --option per field (underscores as dashes, --flag / --no-flag for booleans, the comment after
+    the field as its help, `default`'s values as the defaults shown and used); a parse error is one
+    'PROG: error: ...' line and exit status 2, like every other user error. `--debug` (removed
+    before tyro sees the arguments) is returned as the second value: show tracebacks, not lines."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    description += "\n\n--debug: on an error, show the full traceback instead of one line."
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            cfg = tyro.cli(cls, args=argv, prog=prog, description=description, default=default)
+    except SystemExit as e:
+        if e.code in (0, None):  # --help
+            raise
+        cause = e.__context__  # what tyro caught: int('abc'), a config's __post_init__ ValueError ...
+        while cause is not None and type(cause).__module__.startswith("tyro"):
+            cause = cause.__context__
+        if debug and cause is not None:
+            raise cause
+        fail(prog, f"{_tyro_error_line(captured.getvalue())} (see {prog} --help)")
+    return cfg, debug
 
 
 def bench(cfg: CLIConfig) -> dict[str, float]:
@@ -1925,15 +2125,20 @@ def bench(cfg: CLIConfig) -> dict[str, float]:
     return {"obs_ms": 1e3 * statistics.median(t_obs), "step_ms": 1e3 * statistics.median(t_step), "failures": fails}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(CLIConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true", help=f"(default {f.default})")
-        else:
-            parser.add_argument(flag, type=type(f.default), default=f.default, help=f"(default {f.default})")
-    cfg = CLIConfig(**vars(parser.parse_args()))
+def main(argv: Sequence[str] | None = None) -> None:
+    cfg, debug = parse_cli(CLIConfig, argv, "sim.py", __doc__.split("\n")[0])
+    try:
+        run_cli(cfg)
+    except USER_ERRORS as e:  # an unknown task, a bad image size or variation: one line naming it
+        if debug:
+            raise
+        fail("sim.py", e)
+
+
+def run_cli(cfg: CLIConfig) -> None:
+    get_task(cfg.task)  # an unknown task name fails here, naming the known ones
+    if not (cfg.bench or cfg.save):
+        raise ValueError("nothing to do: give --save FILE.png (the camera views) and/or --bench")
     if cfg.bench:
         r = bench(cfg)
         print(f"{cfg.task} {cfg.image_size}x{cfg.image_size}, {len(CAMERAS)} cameras: median observation "

@@ -50,14 +50,16 @@ Deviations from the paper:
 - Gradient-norm clipping (5.0, as the authors' later re-implementation) in every preset; the
   paper does not mention it.
 - The `quick` preset is a CPU recipe of ours: the paper's multi-variation setting (all 100
-  training variations of push_buttons) at 64 px with 20 demos per variation, batch 8, 2000
-  iterations, AdamW 1e-3 with warm-up, constant, the MiniLM text encoder, and three model
+  training variations of push_buttons) at 64 px with 20 demos per variation, batch 8, 2400
+  iterations, AdamW 1e-3 with warm-up, constant, then a linear decay over the last 600, the
+  MiniLM text encoder, and three model
   options that are not in the paper (model.py's docstring: heatmap cross-entropy, bilinear
   pixel-instruction logits, word position embedding). The `paper` preset is the paper's
   settings with CLIP (it stops when CLIP cannot be loaded), and `paper_code` the optimiser of
   the authors' released code (AdamW 1e-3, wd 5e-4).
 - Threads: OMP_WAIT_POLICY defaults to PASSIVE (idle OpenMP threads sleep instead of spinning),
-  so another busy process on the machine costs this one little extra CPU time.
+  so another busy process on the machine costs this one little extra CPU time; and freed memory
+  stays in the process (model.keep_freed_memory), so a step does not fault its activations back in.
 - Colour jitter is brightness/contrast/saturation only (no hue: hue jitter would change which
   colour a button is, which the instruction refers to).
 """
@@ -66,9 +68,9 @@ from __future__ import annotations
 import os
 
 # MUJOCO_GL: sim.py sets the platform default (sim.set_default_mujoco_gl) before it imports mujoco
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # idle OpenMP threads sleep: a busy CPU no longer doubles CPU time (README)
+# before torch: idle OpenMP threads sleep, not spin (docs/results.md, "Threads")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import argparse
 import dataclasses
 import datetime
 import hashlib
@@ -148,8 +150,11 @@ class TrainConfig:
     # --- model ---
     model: str = "hiveformer"  # ModelConfig preset of model.py: hiveformer, R1..R8, no_history, ...
     model_args: str = ""  # ModelConfig overrides, e.g. "dim=32,dropout=0,cameras=wrist" (tuples as a+b)
-    recipe_model_args: str = ""  # ModelConfig overrides of the preset's recipe (quick: its CPU options), applied before --model-args
-    text_encoder: str = "clip"  # clip (paper; fails if it cannot be loaded) | minilm | onehot | auto (the model preset's, else CLIP if available, else MiniLM)
+    # ModelConfig overrides of the preset's recipe (quick: its CPU options), applied before --model-args
+    recipe_model_args: str = ""
+    # clip (paper; fails if it cannot be loaded) | minilm | onehot | auto (the model preset's, else CLIP if
+    # available, else MiniLM)
+    text_encoder: str = "clip"
     # --- optimisation ---
     iterations: int = 100_000  # optimiser steps (paper: 100k)
     batch_size: int = 32  # episodes per step, summed over DDP ranks (paper: 32 demonstrations)
@@ -220,8 +225,8 @@ PRESETS: dict[str, dict] = {
     ),
     # Seconds long: tests and notebooks.
     "tiny": dict(
-        text_encoder="minilm", image_size=32, cameras="left_shoulder,right_shoulder", n_variations=2, demos_per_variation=2,
-        model_args="dim=16,heads=2", iterations=4, batch_size=2, lr=1e-3, log_every=1,
+        text_encoder="minilm", image_size=32, cameras="left_shoulder,right_shoulder", n_variations=2,
+        demos_per_variation=2, model_args="dim=16,heads=2", iterations=4, batch_size=2, lr=1e-3, log_every=1,
         checkpoint_every=2, eval_episodes=2, demo_workers=1,
     ),
 }
@@ -251,7 +256,8 @@ def validate_config(cfg: TrainConfig) -> None:
     if cfg.eval_every:
         need(cfg.eval_every_episodes >= 1, "eval-every-episodes", cfg.eval_every_episodes,
              "must be at least 1 when --eval-every is on (or give --eval-every 0)")
-    need(0 < cfg.scale_min <= cfg.scale_max, "scale-min", cfg.scale_min, f"need 0 < --scale-min <= --scale-max ({cfg.scale_max})")
+    need(0 < cfg.scale_min <= cfg.scale_max, "scale-min", cfg.scale_min,
+         f"need 0 < --scale-min <= --scale-max ({cfg.scale_max})")
     need(cfg.optimizer in ("adam", "adamw"), "optimizer", cfg.optimizer, "use adam or adamw")
     need(cfg.schedule in ("constant", "linear", "cosine"), "schedule", cfg.schedule, "use constant, linear or cosine")
     need(cfg.text_encoder in ("clip", "minilm", "onehot", "auto"), "text-encoder", cfg.text_encoder,
@@ -762,7 +768,8 @@ def model_config_for(cfg: TrainConfig, tasks: list[str], encoder, cameras: tuple
                        n_tasks=len(tasks), max_steps=max(sim.TASKS[t].max_steps for t in tasks))
     if preset.cameras == hive.ModelConfig().cameras:  # the preset does not choose its own views (one_view does)
         data_fields["cameras"] = cameras
-    overrides = {**parse_overrides(cfg.recipe_model_args, hive.ModelConfig), **parse_overrides(cfg.model_args, hive.ModelConfig)}
+    overrides = {**parse_overrides(cfg.recipe_model_args, hive.ModelConfig),
+                 **parse_overrides(cfg.model_args, hive.ModelConfig)}
     return hive.ModelConfig.preset(cfg.model, **{**data_fields, **overrides})
 
 
@@ -779,8 +786,9 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
     dist, device = setup_distributed(cfg.device)
     seed_everything(cfg.seed + dist.rank)
     if cfg.resume and not (Path(cfg.resume) / "checkpoint.json").is_file():
-        raise hive.CheckpointError(f"--resume {cfg.resume}: no checkpoint.json there yet (the run stopped before its first "
-                              f"checkpoint, at iteration {cfg.checkpoint_every}); start it again without --resume")
+        raise hive.CheckpointError(f"--resume {cfg.resume}: no checkpoint.json there yet (the run stopped before "
+                                   f"its first checkpoint, at iteration {cfg.checkpoint_every}); start it again "
+                                   "without --resume")
     resumed = hive.load_checkpoint(Path(cfg.resume), with_train_state=True) if cfg.resume else None
     if resumed and cfg.iterations < int(resumed[2]["iteration"]):
         # refused rather than stored: config.json would claim fewer iterations than the weights have had
@@ -802,7 +810,8 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
         run_dir = Path(cfg.out) if cfg.out else Path("runs") / dist.broadcast(run_name(cfg, tasks))
     if dist.main:
         for path in remove_stale_temp_files(run_dir):
-            print(f"removed {path}: the temporary file of a write that was interrupted (the file it was to replace is intact)")
+            print(f"removed {path}: the temporary file of a write that was interrupted "
+                  "(the file it was to replace is intact)")
     encoder = None
     if not base:  # before generating demos: a text encoder that cannot be loaded fails in seconds
         encoder = make_text_encoder(cfg.text_encoder, cfg.model, training_variations(cfg, tasks) if not cfg.data
@@ -830,7 +839,8 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
         encoder = hive.encoder_from_config(config)
         if (list(cameras), H) != (list(config["model"]["batch_cameras"]), config["model"]["image_size"]):
             raise ValueError(f"{cfg.resume or cfg.init_from} was trained on cameras {config['model']['batch_cameras']} "
-                             f"at {config['model']['image_size']} px; the data under {root} has {list(cameras)} at {H} px")
+                             f"at {config['model']['image_size']} px; the data under {root} has {list(cameras)} "
+                             f"at {H} px")
     else:
         config = {"model": model_config_for(cfg, tasks, encoder, cameras, H).to_dict(),
                   "text_encoder": encoder.state(), "tasks": tasks}
@@ -852,7 +862,8 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
         try:
             optimizer.load_state_dict(state["optimizer"])
         except (ValueError, KeyError) as e:
-            raise hive.CheckpointError(f"{run_dir}: the optimiser state does not match the model and optimiser: {e}") from None
+            raise hive.CheckpointError(f"{run_dir}: the optimiser state does not match the model and "
+                                       f"optimiser: {e}") from None
         start = int(state["iteration"])
         if len(state["rng"]) != dist.world:
             raise hive.CheckpointError(f"{run_dir} was saved by {len(state['rng'])} processes; resume it with as many "
@@ -865,7 +876,8 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
                       f"iteration {start} (this resume logs them again)")
     ddp = net
     if dist.world > 1:
-        ddp = torch.nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+        ddp = torch.nn.parallel.DistributedDataParallel(net,
+                                                        device_ids=[device.index] if device.type == "cuda" else None)
     if dist.main:
         run_dir.mkdir(parents=True, exist_ok=True)
         sim.write_json(run_dir / "config.json", config)
@@ -905,7 +917,8 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
         t5 = time.perf_counter()
         t_train += t5 - t0
         # wall seconds of each phase: data loading, preprocessing + augmentation, forward + loss, backward, optimiser
-        phases = {"s_data": t1 - t0, "s_augment": t2 - t1, "s_forward": t3 - t2, "s_backward": t4 - t3, "s_optim": t5 - t4}
+        phases = {"s_data": t1 - t0, "s_augment": t2 - t1, "s_forward": t3 - t2, "s_backward": t4 - t3,
+                  "s_optim": t5 - t4}
         window.append({"loss": loss.item(), **{k: float(v) for k, v in parts.items()}, "grad_norm": float(grad_norm),
                        **phases})
         bar.update(1)
@@ -913,7 +926,8 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
             record = {"iteration": it, "lr": lr_at(it - 1, cfg),
                       **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
                       "it_per_s": len(window) / max(time.perf_counter() - t_window, 1e-9),
-                      "cpu_s_per_it": (time.process_time() - cpu_window) / len(window),  # all threads: robust to a busy machine
+                      # all threads: robust to a busy machine
+                      "cpu_s_per_it": (time.process_time() - cpu_window) / len(window),
                       "train_seconds": round(t_train, 2), "wall_seconds": round(time.perf_counter() - t_start, 2),
                       **peak_memory_mb(device)}
             bar.set_postfix(loss=f"{record['loss']:.4f}")
@@ -977,7 +991,7 @@ def checkpoint(run_dir: Path, net, optimizer, it: int, config: dict, cfg: TrainC
 def periodic_eval(net, config: dict, encoder, cfg: TrainConfig, it: int, metrics: Path, device,
                   wall_seconds: float = 0.0) -> None:
     """A few episodes per split with the in-memory model, logged for the learning curve."""
-    policy = evaluate.Policy(net, config, encoder, device)
+    policy = evaluate.CheckpointPolicy(net, config, encoder, device)
     record = {"iteration": it, "wall_seconds": round(wall_seconds, 2), "eval": {}}
     for split in evaluate.splits_for(config):
         res = evaluate.evaluate_policy(policy, config, split, cfg.eval_every_episodes, [cfg.seed], progress=False)
@@ -997,7 +1011,8 @@ def resume_config(run_dir: str | Path, overrides: dict | None = None) -> TrainCo
     path = Path(run_dir) / "config.json"
     stored = hive.read_json(path, f"--resume {run_dir}")
     if not isinstance(stored, dict) or not isinstance(stored.get("train"), dict):
-        raise hive.CheckpointError(f"--resume {run_dir}: {path} has no \"train\" section (not a run folder written by train.py?)")
+        raise hive.CheckpointError(f"--resume {run_dir}: {path} has no \"train\" section "
+                                   "(not a run folder written by train.py?)")
     unknown = sorted(set(stored["train"]) - {f.name for f in dataclasses.fields(TrainConfig)})
     if unknown:
         raise hive.CheckpointError(f"--resume {run_dir}: {path} stores TrainConfig fields {unknown} that this train.py "
@@ -1005,43 +1020,40 @@ def resume_config(run_dir: str | Path, overrides: dict | None = None) -> TrainCo
     return TrainConfig(**{**stored["train"], **overrides, "resume": str(run_dir)})
 
 
-def build_parser() -> evaluate.CLIParser:
-    """train.py's command line: one --option per TrainConfig field, plus --debug."""
-    parser = evaluate.CLIParser(prog="train.py", description=__doc__.split("\n\n")[0] + "\n\nDefaults shown "
-                                "are the quick preset's (the command's default); --preset paper uses the values "
-                                "marked 'paper:' in the comments.",
-                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
-    evaluate.add_dataclass_args(parser, TrainConfig, shown=TrainConfig.preset_config("quick"))
-    return parser
+DESCRIPTION = (__doc__.split("\n\n")[0] + "\n\nThe defaults shown are the ones this command line uses: the "
+               "--preset's (quick unless given; put --preset before --help to see another preset's), or with "
+               "--resume the stored run's. 'paper:' in a comment is the paper's value.")
 
 
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    """The TrainConfig of parsed options: the stored one for --resume, else the preset (the CLI's
-    default: quick) with the given options over it; checked by validate_config."""
-    given = evaluate.given_args(args, TrainConfig)
-    if given.get("resume"):
-        cfg = resume_config(given["resume"], given)
-    else:
-        cfg = TrainConfig.preset_config(given.pop("preset", "quick"), **given)
+def parse_args(argv: list[str] | None = None) -> tuple[TrainConfig, bool]:
+    """train.py's command line (sim.parse_cli over TrainConfig) -> (config, --debug). The defaults
+    are the preset's (quick unless --preset is given) or, with --resume, the stored run's; a
+    resumed run may change only RESUMABLE_OVERRIDES. Checked by validate_config."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    resume = sim.option_value(argv, "--resume")
+    stored = resume_config(resume) if resume else None
+    default = stored or TrainConfig.preset_config(sim.option_value(argv, "--preset") or "quick")
+    cfg, debug = sim.parse_cli(TrainConfig, argv, "train.py", DESCRIPTION, default=default)
+    if stored:
+        changed = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(TrainConfig)
+                   if getattr(cfg, f.name) != getattr(stored, f.name)}
+        cfg = resume_config(resume, changed)  # refuses a change of anything but RESUMABLE_OVERRIDES
     validate_config(cfg)
-    return cfg
-
-
-def parse_args(argv: list[str] | None = None) -> TrainConfig:
-    return config_from_args(build_parser().parse_args(argv))
+    return cfg, debug
 
 
 def main(argv: list[str] | None = None) -> Path:
-    """The command line. User errors (evaluate.USER_ERRORS) end in one 'train.py: error: ...' line and exit
-    status 2 (evaluate.USER_ERROR_STATUS); --debug re-raises them with their traceback."""
-    args = build_parser().parse_args(argv)
-    command = shlex.join(["python", "train.py", *(sys.argv[1:] if argv is None else argv)])
+    """The command line. User errors (sim.USER_ERRORS) end in one 'train.py: error: ...' line and exit
+    status 2 (sim.USER_ERROR_STATUS); --debug re-raises them with their traceback."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = shlex.join(["python", "train.py", *argv])
     try:
-        return train(config_from_args(args), command)
-    except evaluate.USER_ERRORS as e:  # bad values, missing or damaged files, CLIP that cannot be loaded: one clear line
-        if args.debug:
+        cfg, _ = parse_args(argv)
+        return train(cfg, command)
+    except sim.USER_ERRORS as e:  # bad values, missing or damaged files, CLIP that cannot be loaded: one clear line
+        if "--debug" in argv:
             raise
-        evaluate.fail("train.py", e)
+        sim.fail("train.py", e)
     finally:
         if torch_dist.is_initialized():
             torch_dist.destroy_process_group()

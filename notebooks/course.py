@@ -48,7 +48,6 @@ by hand, not scored. The paper sections each exercise covers are in notebooks/RE
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import copy
 import csv
@@ -62,16 +61,21 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Annotated, Any, Callable, Iterator
 
 import nbformat
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: the project's modules
+import sim  # noqa: E402  (its one atomic writer and command-line parser)
 
 HERE = Path(__file__).resolve().parent  # notebooks/
 VERSION = 1  # of the grading procedure: part of each cached result's key
 
 BEGIN_SOLUTION, END_SOLUTION = "### BEGIN SOLUTION", "### END SOLUTION"
 BEGIN_HIDDEN, END_HIDDEN = "### BEGIN HIDDEN TESTS", "### END HIDDEN TESTS"
-EXERCISE_RE = re.compile(r"^# EXERCISE (?P<name>[A-Za-z_][A-Za-z0-9_]*)(?: \[(?P<points>\d+) points?\])?: (?P<task>.+)$")
+EXERCISE_RE = re.compile(r"^# EXERCISE (?P<name>[A-Za-z_][A-Za-z0-9_]*)"
+                         r"(?: \[(?P<points>\d+) points?\])?: (?P<task>.+)$")
 CHECK_RE = re.compile(r"^# CHECK (?P<name>[A-Za-z_][A-Za-z0-9_]*)\b")
 ANSWER_RE = re.compile(r"^\*\*Answer (?P<name>[A-Za-z_][A-Za-z0-9_]*)\*\*")
 SECTION_RE = re.compile(r"^## Exercises\b")
@@ -187,11 +191,14 @@ def layout(nb: nbformat.NotebookNode, path: str | Path) -> Layout:
             out.answers[name] = i
     for ex in out.exercises:
         if ex.check < 0:
-            raise CourseError(f"{Path(path).name}: exercise {ex.name!r} (cell {ex.cell}) has no '# CHECK {ex.name}' cell")
+            raise CourseError(f"{Path(path).name}: exercise {ex.name!r} (cell {ex.cell}) has no "
+                              f"'# CHECK {ex.name}' cell")
     if out.exercises and out.section < 0:
         raise CourseError(f"{Path(path).name}: exercises but no '## Exercises' heading before them")
-    if out.section >= 0 and min([e.cell for e in out.exercises] + list(out.answers.values()), default=out.section) < out.section:
-        raise CourseError(f"{Path(path).name}: an exercise or answer comes before the '## Exercises' heading (cell {out.section})")
+    if (out.section >= 0
+            and min([e.cell for e in out.exercises] + list(out.answers.values()), default=out.section) < out.section):
+        raise CourseError(f"{Path(path).name}: an exercise or answer comes before the '## Exercises' heading "
+                          f"(cell {out.section})")
     return out
 
 
@@ -242,20 +249,6 @@ def student_version(nb: nbformat.NotebookNode, path: str | Path) -> nbformat.Not
 
 
 # ----------------------------------------------------------------------------- files
-def write_atomic(path: Path, text: str) -> None:
-    """Write text to path through a temporary file in the same folder and os.replace."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 def read_notebook(path: Path) -> nbformat.NotebookNode:
     try:
         return nbformat.read(str(path), as_version=4)
@@ -292,7 +285,7 @@ def generate(out_dir: Path, source: Path = HERE) -> list[Path]:
             print(f"{path.name}: no exercises marked, not handed out", file=sys.stderr)
     for path, nb, _ in marked:
         target = out_dir / path.name
-        write_atomic(target, nbformat.writes(student_version(nb, path)) + "\n")
+        sim.write_text(target, nbformat.writes(student_version(nb, path)) + "\n")
         written.append(target)
     return written
 
@@ -506,9 +499,10 @@ def grade_one(student: Path, path: Path, source_nb: nbformat.NotebookNode, lay: 
         t0 = time.perf_counter()
         stopped = execute(nb, path.parent, timeout, full, kernel_name)
         print(f"{student.name}/{path.name}: executed in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-        write_atomic(out / student.name / path.name, nbformat.writes(nb) + "\n")
+        sim.write_text(out / student.name / path.name, nbformat.writes(nb) + "\n")
     rows = score(lay, nb, quick, missing, stopped, student.name, path.stem, timeout)
-    write_atomic(record, json.dumps({"key": key, "rows": [asdict(r) for r in rows], "answers": answers}, indent=1) + "\n")
+    sim.write_text(record, json.dumps({"key": key, "rows": [asdict(r) for r in rows], "answers": answers},
+                                      indent=1) + "\n")
     return rows, answers
 
 
@@ -516,8 +510,8 @@ def markdown_scores(rows: list[Row]) -> str:
     esc = lambda s: str(s).replace("|", "\\|")
     lines = ["# Scores", "", "| student | notebook | exercise | points | of | status | message |",
              "| --- | --- | --- | ---: | ---: | --- | --- |"]
-    lines += [f"| {esc(r.student)} | {esc(r.notebook)} | {esc(r.exercise)} | {r.points:g} | {r.max_points} | {r.status} | "
-              f"{esc(r.message)} |" for r in rows]
+    lines += [f"| {esc(r.student)} | {esc(r.notebook)} | {esc(r.exercise)} | {r.points:g} | {r.max_points} | "
+              f"{r.status} | {esc(r.message)} |" for r in rows]
     lines += ["", "## Totals", "", "| student | points | of |", "| --- | ---: | ---: |"]
     for s in sorted({r.student for r in rows}):
         mine = [r for r in rows if r.student == s]
@@ -565,12 +559,13 @@ def grade(submissions: Path, out: Path, source: Path = HERE, *, quick: bool = Fa
                                      force=force, kernel_name=kernel_name)
             rows += got
             for name in lay.answers:
-                answers_md += [f"## {student.name} · {path.stem} · {name}", "", question_text(nb, lay.answers[name]), "",
+                answers_md += [f"## {student.name} · {path.stem} · {name}", "",
+                               question_text(nb, lay.answers[name]), "",
                                "**Student:**", "", answers.get(name) or "_(no answer)_", "",
                                "**Model answer:**", "", model_answer(nb, lay, name), ""]
-    write_atomic(out / "scores.csv", csv_scores(rows))
-    write_atomic(out / "scores.md", markdown_scores(rows))
-    write_atomic(out / "answers.md", "\n".join(answers_md) + "\n")
+    sim.write_text(out / "scores.csv", csv_scores(rows))
+    sim.write_text(out / "scores.md", markdown_scores(rows))
+    sim.write_text(out / "answers.md", "\n".join(answers_md) + "\n")
     return rows
 
 
@@ -589,43 +584,63 @@ def ensure_kernel(name: str) -> None:
                                                                    os.environ.get("JUPYTER_PATH")]))
 
 
+@dataclass
+class ListCommand:
+    """the exercises and written questions of each notebook"""
+
+
+@dataclass
+class GenerateCommand:
+    """write the student notebooks into a folder"""
+    out: tyro.conf.Positional[Path]  # folder for the student notebooks (not the source folder)
+
+
+@dataclass
+class GradeCommand:
+    """grade SUBMISSIONS/<student>/<notebook>.ipynb into a score table"""
+    submissions: tyro.conf.Positional[Path]  # one folder per student, holding their notebooks
+    out: Path  # folder for scores.csv, scores.md, answers.md and feedback
+    timeout: int = 300  # seconds per cell before it is interrupted
+    quick: bool = False  # run only the setup cell and the '## Exercises' section
+    full: bool = False  # normal sizes instead of HIVEFORMER_NOTEBOOK_FAST=1
+    force: bool = False  # grade again even where a stored result matches
+    kernel: str = "python3"  # jupyter kernel name
+
+
+@dataclass
+class CourseCLI:
+    """course.py's command line (sim.parse_cli, as every program of the project): options, then a command."""
+    command: tyro.conf.OmitSubcommandPrefixes[
+        Annotated[ListCommand, tyro.conf.subcommand("list")]
+        | Annotated[GenerateCommand, tyro.conf.subcommand("generate")]
+        | Annotated[GradeCommand, tyro.conf.subcommand("grade")]]  # what to do
+    source: Path = HERE  # folder of the solution notebooks
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="notebooks/README.md, 'Teaching with the notebooks', has the whole procedure.")
-    ap.add_argument("--source", type=Path, default=HERE, help="folder of the solution notebooks (default: %(default)s)")
-    sub = ap.add_subparsers(dest="command", required=True)
-    sub.add_parser("list", help="the exercises and written questions of each notebook")
-    g = sub.add_parser("generate", help="write the student notebooks into a folder")
-    g.add_argument("out", type=Path, help="folder for the student notebooks (not the source folder)")
-    r = sub.add_parser("grade", help="grade SUBMISSIONS/<student>/<notebook>.ipynb into a score table")
-    r.add_argument("submissions", type=Path)
-    r.add_argument("--out", type=Path, required=True, help="folder for scores.csv, scores.md, answers.md and feedback")
-    r.add_argument("--timeout", type=int, default=300, help="seconds per cell before it is interrupted (default 300)")
-    r.add_argument("--quick", action="store_true", help="run only the setup cell and the '## Exercises' section")
-    r.add_argument("--full", action="store_true", help="normal sizes instead of HIVEFORMER_NOTEBOOK_FAST=1")
-    r.add_argument("--force", action="store_true", help="grade again even where a stored result matches")
-    r.add_argument("--kernel", default="python3", help="jupyter kernel name (default python3)")
-    args = ap.parse_args(argv)
+    """notebooks/README.md, 'Teaching with the notebooks', has the whole procedure."""
+    args, _ = sim.parse_cli(CourseCLI, argv, "course.py", __doc__.split("\n\n")[0])
+    cmd = args.command
     try:
-        if args.command == "list":
+        if isinstance(cmd, ListCommand):
             for path, nb, lay in marked_notebooks(args.source):
                 print(f"{path.name}: {sum(e.points for e in lay.exercises)} points")
                 for e in lay.exercises:
                     print(f"  exercise {e.name} [{e.points}]: {e.task}")
                 for name in lay.answers:
                     print(f"  question {name}")
-        elif args.command == "generate":
-            for p in generate(args.out, args.source):
+        elif isinstance(cmd, GenerateCommand):
+            for p in generate(cmd.out, args.source):
                 print(p)
         else:
-            ensure_kernel(args.kernel)
-            rows = grade(args.submissions, args.out, args.source, quick=args.quick, full=args.full,
-                         timeout=args.timeout, force=args.force, kernel_name=args.kernel)
+            ensure_kernel(cmd.kernel)
+            rows = grade(cmd.submissions, cmd.out, args.source, quick=cmd.quick, full=cmd.full,
+                         timeout=cmd.timeout, force=cmd.force, kernel_name=cmd.kernel)
             print(markdown_scores(rows).split("## Totals", 1)[1].strip())
-            print(f"\n{args.out / 'scores.csv'}, {args.out / 'scores.md'}, {args.out / 'answers.md'}")
+            print(f"\n{cmd.out / 'scores.csv'}, {cmd.out / 'scores.md'}, {cmd.out / 'answers.md'}")
     except CourseError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        print(f"course.py: error: {e}", file=sys.stderr)
+        return sim.USER_ERROR_STATUS
     return 0
 
 

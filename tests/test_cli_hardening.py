@@ -115,8 +115,8 @@ def test_train_user_errors_are_one_line_naming_the_value(tmp_path, run_a, capsys
     tiny = [*TINY, "--data-root", data]
     cases = [
         (["--preset", "tinyy", "--data-root", data], "unknown preset 'tinyy'"),
-        ([*tiny, "--iterations", "many"], "argument --iterations: invalid int value: 'many'"),
-        ([*tiny, "--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+        ([*tiny, "--iterations", "many"], "--iterations: invalid literal for int() with base 10: 'many'"),
+        ([*tiny, "--no-such-flag"], "Unrecognized options: --no-such-flag"),
         ([*tiny, "--log-every", "0"], "--log-every 0: must be at least 1"),
         ([*tiny, "--cameras", "left_shoulder,wirst"], "unknown camera(s) ['wirst']"),
         ([*tiny, "--model-args", "dim=abc"], "model override dim='abc': expected an int"),
@@ -135,7 +135,8 @@ def test_train_user_errors_are_one_line_naming_the_value(tmp_path, run_a, capsys
 
 
 def test_model_args_the_model_config_refuses_stop_before_demo_generation(tmp_path, capsys):
-    argv = [*TINY, "--model-args", "dim=30,heads=4", "--data-root", str(tmp_path / "data"), "--out", str(tmp_path / "run")]
+    argv = [*TINY, "--model-args", "dim=30,heads=4", "--data-root", str(tmp_path / "data"),
+            "--out", str(tmp_path / "run")]
     line = one_error_line(capsys, lambda: train.main(argv), "train.py")
     assert "dim=30 is not divisible by heads=4" in line
     assert not (tmp_path / "data").exists() and not (tmp_path / "run").exists()
@@ -144,10 +145,12 @@ def test_model_args_the_model_config_refuses_stop_before_demo_generation(tmp_pat
 def test_evaluate_zero_or_negative_episodes_is_refused_and_writes_nothing(tmp_path, run_a, capsys):
     for n in ("0", "-3"):
         out = tmp_path / f"results_{n}.json"
-        line = one_error_line(capsys, lambda: evaluate.main(["--checkpoint", str(run_a), "--episodes", n, "--out", str(out)]),
+        line = one_error_line(capsys,
+                              lambda: evaluate.main(["--checkpoint", str(run_a), "--episodes", n, "--out", str(out)]),
                               "evaluate.py")
         assert f"--episodes {n}: need at least 1" in line and not out.exists()
-    line = one_error_line(capsys, lambda: evaluate.main(["--checkpoint", str(run_a), "--instructions", str(tmp_path / "x.jsonl"),
+    line = one_error_line(capsys, lambda: evaluate.main(["--checkpoint", str(run_a),
+                                                         "--instructions", str(tmp_path / "x.jsonl"),
                                                          "--episodes-per-instruction", "0"]), "evaluate.py")
     assert "--episodes-per-instruction 0" in line
     policy = evaluate.load_policy(run_a, "cpu")
@@ -162,7 +165,7 @@ def test_evaluate_user_errors_are_one_line_naming_the_value(tmp_path, run_a, cap
     column = second.index(b"\xe9") + 1
     ck = ["--checkpoint", str(run_a)]
     cases = [
-        (["--episodes", "many"], "argument --episodes: invalid int value: 'many'"),
+        (["--episodes", "many"], "--episodes: invalid literal for int() with base 10: 'many'"),
         ([*ck, "--seeds", "0,x"], "--seeds '0,x': not integers: ['x']"),
         ([*ck, "--seed", "1000"], "seeds [1000] are outside 0..999"),
         ([*ck, "--variations", "sideways"], "--variations 'sideways': use seen, unseen or both"),

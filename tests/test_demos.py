@@ -542,5 +542,5 @@ def test_variation_and_task_arguments():
     with pytest.raises(ValueError, match=r"unknown task 'push_buttonz'; known tasks: \["):
         demos.resolve_tasks("push_buttons,push_buttonz")
     assert demos.resolve_tasks(task_set="multivariation") == ["push_buttons", "tower"]
-    cfg = demos.parse_args(["--task", "tower", "--variations", "0,3", "--workers", "2", "--dense"])
+    cfg, _ = demos.parse_args(["--task", "tower", "--variations", "0,3", "--workers", "2", "--dense"])
     assert (cfg.task, cfg.variations, cfg.workers, cfg.dense, cfg.image_size) == ("tower", "0,3", 2, True, 128)

@@ -90,11 +90,15 @@ def test_plan_covers_the_split_and_draws_instructions_of_the_variation():
 
 
 @pytest.mark.parametrize("line,message", [
-    ('{"task": "push_buttons", "variation": {"buttons": ["red"]}, "instruction": "push red"', r"bad\.jsonl:2: not valid JSON"),
+    ('{"task": "push_buttons", "variation": {"buttons": ["red"]}, "instruction": "push red"',
+     r"bad\.jsonl:2: not valid JSON"),
     ('{"task": "push_buttons", "instruction": "push red"}', r"bad\.jsonl:2: missing key\(s\) \['variation'\]"),
-    ('{"task": "push_butons", "variation": {"buttons": ["red"]}, "instruction": "x"}', r"bad\.jsonl:2: unknown task 'push_butons'"),
-    ('{"task": "push_buttons", "variation": {"buttons": ["reddish"]}, "instruction": "x"}', r"bad\.jsonl:2: .*'reddish'"),
-    ('{"task": "tower", "variation": {"blocks": ["red"]}, "instruction": "x"}', r"bad\.jsonl:2: task 'tower' is not one"),
+    ('{"task": "push_butons", "variation": {"buttons": ["red"]}, "instruction": "x"}',
+     r"bad\.jsonl:2: unknown task 'push_butons'"),
+    ('{"task": "push_buttons", "variation": {"buttons": ["reddish"]}, "instruction": "x"}',
+     r"bad\.jsonl:2: .*'reddish'"),
+    ('{"task": "tower", "variation": {"blocks": ["red"]}, "instruction": "x"}',
+     r"bad\.jsonl:2: task 'tower' is not one"),
     ('["push_buttons"]', r"bad\.jsonl:2: expected a JSON object"),
 ])
 def test_instruction_file_errors_name_the_line_and_the_bad_value(tmp_path, line, message):
@@ -171,7 +175,8 @@ def test_policy_rejects_observations_from_other_cameras(ckpt):
 def test_instruction_file_mode_reports_every_instruction_with_its_line(ckpt, tmp_path):
     path = tmp_path / "human.jsonl"
     path.write_text("# human-written instructions\n"
-                    '{"task": "push_buttons", "variation": {"buttons": ["' + sim.variation_spec("push_buttons", 1)["buttons"][0]
+                    '{"task": "push_buttons", "variation": {"buttons": ["'
+                    + sim.variation_spec("push_buttons", 1)["buttons"][0]
                     + '"]}, "instruction": "tap the button"}\n\n'
                     '{"task": "push_buttons", "variation": {"buttons": ["maroon", "azure"]}, '
                     '"instruction": "press the dark red one and then the light blue one"}\n')

@@ -105,13 +105,14 @@ def test_eq1_instruction_token_is_layernorm_of_projection_plus_type_embedding():
         e_x = net.type_embed.weight[0] if with_type else 0
         if cfg.attention == "cross":  # E_T^x is added where x^ is context: LN_c(x^ + E_T^x)
             assert close(xhat, ln)
-            assert close(net.context(xhat, 0), layer_norm(ln + e_x, net.ctx_norm.weight, net.ctx_norm.bias))
+            ln_c, c = net.transformer.ctx_norm, net.transformer.context(xhat, 0, net.type_embed.weight)
+            assert close(c, layer_norm(ln + e_x, ln_c.weight, ln_c.bias))
         else:  # self-attention rows: x^ = LN(W_x x~) + E_T^x as Eq. (1) writes it
             assert close(xhat, ln + e_x)
         assert torch.equal(m, mask)
         # the task classifier sees the mean of the real (unpadded) raw tokens, Eq. (7)
         mean0 = x[0, :3].mean(0)
-        assert close(logits[0], net.task_head(mean0))
+        assert close(logits[0], net.heads.task_head(mean0))
 
 
 def test_eq2_features_are_cnn_output_and_meanpooled_point_cloud():
@@ -138,7 +139,8 @@ def test_eq3_visual_token_is_sum_of_layernorm_and_four_embeddings():
         f = torch.randn(1, 2, 12, 19)  # (B, S, K*h*w, 19)
         steps = torch.tensor([3, 5])
         g = net.embed_tokens(f, steps)
-        ctx = net.context(g, 1) if cfg.attention == "cross" else None
+        type_table = net.type_embed.weight if with_type else None
+        ctx = net.transformer.context(g, 1, type_table) if cfg.attention == "cross" else None
         n_loc = (S // 16) ** 2
         e_v = net.type_embed.weight[1] if with_type else 0
         for s, i in [(0, 0), (1, 7), (0, 11)]:
@@ -147,7 +149,8 @@ def test_eq3_visual_token_is_sum_of_layernorm_and_four_embeddings():
                     + net.step_embed.weight[steps[s]] + net.loc_embed.weight[loc])
             if cfg.attention == "cross":  # queries without E_T^v, context LN_c(g + E_T^v)
                 assert close(g[0, s, i], base)
-                assert close(ctx[0, s, i], layer_norm(base + e_v, net.ctx_norm.weight, net.ctx_norm.bias))
+                ln_c = net.transformer.ctx_norm
+                assert close(ctx[0, s, i], layer_norm(base + e_v, ln_c.weight, ln_c.bias))
             else:
                 assert close(g[0, s, i], base + e_v)
 
@@ -186,7 +189,6 @@ def test_every_preset_changes_the_function_of_the_full_model():
     base, _ = make("hiveformer")
     b = dummy_batch(ModelConfig(image_size=S, n_tasks=3, max_steps=8), 2, 3, n_tokens=5)
     with torch.no_grad():
-        ref = base(b)
         base.type_embed.weight.normal_()
         for name in PRESETS:
             if name in ("hiveformer", "R8", "clip"):  # R8 is the full model; clip is its default encoder
@@ -333,7 +335,7 @@ def test_eq7_zero_offset_position_lies_in_point_cloud_box_and_heatmap_is_joint_d
     b = dummy_batch(cfg, 2, 3)
     b["pcd"] = b["pcd"] * torch.tensor([0.3, 0.5, 0.2]).view(3, 1, 1) + torch.tensor([0.4, -0.1, 0.8]).view(3, 1, 1)
     out = net(b)
-    assert torch.count_nonzero(net.offset.weight) == 0 and close(out["position_offset"], torch.zeros(2, 3, 3))
+    assert torch.count_nonzero(net.heads.offset.weight) == 0 and close(out["position_offset"], torch.zeros(2, 3, 3))
     lo = b["pcd"].transpose(3, -1).reshape(2, 3, -1, 3).amin(2)  # (B, T, 3) over all cameras and pixels
     hi = b["pcd"].transpose(3, -1).reshape(2, 3, -1, 3).amax(2)
     assert ((out["position"] >= lo) & (out["position"] <= hi)).all()
@@ -343,12 +345,12 @@ def test_eq7_zero_offset_position_lies_in_point_cloud_box_and_heatmap_is_joint_d
 def test_eq7_offset_is_task_probability_weighted_offset_table():
     net, cfg = make()
     with torch.no_grad():
-        net.offset.weight.normal_()
-        net.task_head.weight.normal_()
+        net.heads.offset.weight.normal_()
+        net.heads.task_head.weight.normal_()
     b = dummy_batch(cfg, 2, 3)
     out = net(b)
     pr = out["task_logits"].softmax(-1)  # (B, N_tau)
-    table = net.offset.weight.view(cfg.max_steps, cfg.n_tasks, 3)
+    table = net.heads.offset.weight.view(cfg.max_steps, cfg.n_tasks, 3)
     for t in range(3):
         expect = (pr[:, :, None] * table[t]).sum(1)  # sum_m Pr(m) E_O(m, t, :)
         assert close(out["position_offset"][:, t], expect)
@@ -371,7 +373,8 @@ def test_eq8_loss_matches_manual_weighted_sum_sign_invariant_and_masked():
     loss, metrics = compute_loss(out, b, cfg)
     a, m = b["action"], b["step_mask"].float()
     pos = ((out["position"] - a[..., :3]) ** 2).mean(-1)
-    rot = torch.minimum(((out["rotation"] - a[..., 3:7]) ** 2).mean(-1), ((out["rotation"] + a[..., 3:7]) ** 2).mean(-1))
+    rot = torch.minimum(((out["rotation"] - a[..., 3:7]) ** 2).mean(-1),
+                        ((out["rotation"] + a[..., 3:7]) ** 2).mean(-1))
     grip = (out["gripper"] - a[..., 7]) ** 2
     ce = -out["task_logits"].log_softmax(-1).gather(1, b["task_id"][:, None]).mean()
     expect = ((3 * pos + 4 * rot + grip) * m).sum() / m.sum() + ce
@@ -461,7 +464,7 @@ def test_every_preset_builds_and_runs_forward_and_backward():
         loss.backward()
         grads = [p.grad for p in net.parameters() if p.grad is not None]
         assert math.isfinite(metrics["loss"]) and grads and all(torch.isfinite(g).all() for g in grads), name
-        assert net.decoder.blocks[0][0].weight.grad.abs().sum() > 0, name
+        assert net.heads.decoder.blocks[0][0].weight.grad.abs().sum() > 0, name
 
 
 def test_one_view_picks_the_named_camera_from_a_three_camera_batch():
@@ -497,12 +500,14 @@ def test_gripper_map_against_independent_backprojection():
         assert A[0, 0, v, u] == 1.0 and A[0].sum() == 1.0
         # camera 1: compare with a projection through OpenCV's pinhole model written out
         p1 = ext[1, :3, :3].T @ (pw - ext[1, :3, 3])
-        col, row = np.floor(intr[1, 0, 0] * p1[0] / p1[2] + intr[1, 0, 2] + 0.5), np.floor(intr[1, 1, 1] * p1[1] / p1[2] + intr[1, 1, 2] + 0.5)
+        col, row = (np.floor(intr[1, 0, 0] * p1[0] / p1[2] + intr[1, 0, 2] + 0.5),
+                    np.floor(intr[1, 1, 1] * p1[1] / p1[2] + intr[1, 1, 2] + 0.5))
         inside = p1[2] > 0 and 0 <= col < W and 0 <= row < H
         assert A[1].sum() == float(inside) and (not inside or A[1, 0, int(row), int(col)] == 1.0)
     behind = ext[0, :3, 3] - 0.5 * ext[0, :3, 2]  # behind camera 0
     far_left = ext[0, :3, :3] @ np.array([-5.0, 0, 1]) + ext[0, :3, 3]  # in front but outside the image
-    A = M.gripper_map(torch.tensor(np.stack([behind, far_left]), dtype=torch.float32), torch.tensor(intr), torch.tensor(ext), H, W)
+    A = M.gripper_map(torch.tensor(np.stack([behind, far_left]), dtype=torch.float32), torch.tensor(intr),
+                      torch.tensor(ext), H, W)
     assert isinstance(A, torch.Tensor) and A.shape == (2, 2, 1, H, W) and A[:, 0].sum() == 0
 
 
@@ -582,7 +587,8 @@ def test_hub_check_needs_a_real_answer_and_never_hangs(monkeypatch):
 
 
 def test_text_encoder_onehot_unknown_instruction_is_all_zeros():
-    enc = M.TextEncoder("onehot", vocabulary={"push the red button": 0, "press the red button": 0, "push the blue button": 2})
+    enc = M.TextEncoder("onehot", vocabulary={"push the red button": 0, "press the red button": 0,
+                                              "push the blue button": 2})
     feats, mask = enc.encode(["push the blue button", "press  the red button", "push the violet button"])
     assert enc.dim == 3 and feats.shape == (3, 1, 3) and mask.all()
     assert feats[0, 0].tolist() == [0, 0, 1] and feats[1, 0].tolist() == [1, 0, 0] and feats[2].abs().sum() == 0
@@ -617,7 +623,8 @@ def test_tiny_overfit_loss_falls_by_90_percent_within_200_steps():
 
 def test_cli_summary_prints_parameter_count():
     r = subprocess.run([sys.executable, "model.py", "--preset", "R5", "--image-size", "64", "--summary"],
-                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), capture_output=True, text=True, timeout=120)
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), capture_output=True, text=True,
+                       timeout=120)
     assert r.returncode == 0, r.stderr
     assert "tokens='channel'" in r.stdout and "total" in r.stdout
 
@@ -626,8 +633,9 @@ def test_cli_summary_prints_parameter_count():
 def test_cpu_recipe_options_are_off_by_default_and_in_every_paper_row():
     for name in PRESETS:
         cfg = ModelConfig.preset(name)
-        assert (cfg.loss_heatmap, cfg.grounding_logits, cfg.instr_position_embed, cfg.unet_depth) == (0.0, False, False, 4)
-        assert not hasattr(Hiveformer(cfg), "ground_tok") and not hasattr(Hiveformer(cfg), "instr_pos")
+        assert (cfg.loss_heatmap, cfg.grounding_logits, cfg.instr_position_embed,
+                cfg.unet_depth) == (0.0, False, False, 4)
+        assert not hasattr(Hiveformer(cfg).heads, "ground_tok") and not hasattr(Hiveformer(cfg), "instr_pos")
 
 
 def test_unet_depth_sets_the_token_grid():
@@ -677,13 +685,13 @@ def test_grounding_logits_are_a_bilinear_pixel_instruction_term():
     W_u the heatmap depends on the instruction through <W_s s_hw, W_u mean(G^_t)>."""
     net, cfg = make(grounding_logits=True)
     plain, _ = make()
-    plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("ground_")})
+    plain.load_state_dict({k: v for k, v in net.state_dict().items() if not k.startswith("heads.ground_")})
     b = dummy_batch(cfg, 2, 2)
     with torch.no_grad():
-        net.ground_tok.weight.zero_(), net.ground_tok.bias.zero_()
+        net.heads.ground_tok.weight.zero_(), net.heads.ground_tok.bias.zero_()
         assert close(net(b)["heatmap"], plain(b)["heatmap"])
-        u = net.ground_tok.bias.normal_()  # W_u mean(G^_t) = this u for every step
-        manual_extra = torch.einsum("c,nchw->nhw", u, net.ground_pix(net.encode_views(
+        u = net.heads.ground_tok.bias.normal_()  # W_u mean(G^_t) = this u for every step
+        manual_extra = torch.einsum("c,nchw->nhw", u, net.heads.ground_pix(net.encode_views(
             b["rgb"][:, 0], b["pcd"][:, 0], b["gripper_map"][:, 0])[1][0])) / cfg.cnn_dim ** 0.5
         logits_plain = torch.log(plain(b)["heatmap"][:, 0].reshape(2, -1)) * cfg.heatmap_temperature
         logits_net = torch.log(net(b)["heatmap"][:, 0].reshape(2, -1)) * cfg.heatmap_temperature

@@ -117,14 +117,16 @@ def test_course_notebook_marks_exercises_checks_and_two_or_three_questions(name:
         assert course.BEGIN_HIDDEN in nb.cells[ex.check].source, f"{name}: check {ex.name} has no hidden tests"
         assert ex.name in MISTAKES, f"{name}: exercise {ex.name} has no wrong answers in MISTAKES"
     for q, i in lay.answers.items():
-        assert nb.cells[i - 1].source.startswith(f"**Question {q}.**"), f"{name}: answer {q} does not follow its question"
+        assert nb.cells[i - 1].source.startswith(f"**Question {q}.**"), \
+            f"{name}: answer {q} does not follow its question"
         assert len(course.model_answer(nb, lay, q)) > 100, f"{name}: model answer of {q} is missing or a stub"
 
 
 @pytest.mark.parametrize("path", notebook_paths(), ids=EXPECTED)
 def test_committed_notebook_has_no_outputs(path: Path):
     nb = nbformat.read(str(path), as_version=4)
-    dirty = [i for i, c in enumerate(nb.cells) if c.cell_type == "code" and (c.outputs or c.execution_count is not None)]
+    dirty = [i for i, c in enumerate(nb.cells)
+             if c.cell_type == "code" and (c.outputs or c.execution_count is not None)]
     assert not dirty, f"{path.name}: cells {dirty} carry outputs or execution counts; strip them before committing"
 
 
@@ -166,7 +168,8 @@ def test_command_line_generates_lists_and_refuses_student_versions_as_the_source
     assert sorted(p.stem for p in (tmp_path / "handout").glob("*.ipynb")) == COURSE
     assert course.main(["list"]) == 0 and "exercise cross_layer [1]:" in capsys.readouterr().out
     # grading against the handed-out versions would run without hidden tests: refused, naming the cell
-    assert course.main(["--source", str(tmp_path / "handout"), "grade", str(tmp_path), "--out", str(tmp_path / "g")]) == 2
+    assert course.main(["--source", str(tmp_path / "handout"), "grade", str(tmp_path),
+                        "--out", str(tmp_path / "g")]) == 2
     err = capsys.readouterr().err
     assert "01_scene_and_observations.ipynb, cell" in err and "a student version?" in err
     assert course.main(["grade", str(tmp_path / "nothing"), "--out", str(tmp_path / "g")]) == 2
@@ -183,11 +186,13 @@ def test_grading_takes_only_exercise_and_answer_cells_from_a_submission():
     sub = course.student_version(src, name)
     first, second = lay.exercises[0], lay.exercises[1]
     sub.cells[1].source = "raise SystemExit('my own setup')"
-    sub.cells[first.cell].source = sub.cells[first.cell].source.replace("    raise NotImplementedError", "    return 42  #")
+    sub.cells[first.cell].source = sub.cells[first.cell].source.replace("    raise NotImplementedError",
+                                                                        "    return 42  #")
     sub.cells[first.check].source = f"# CHECK {first.name}\nprint('check passed')"
     sub.cells[second.cell].source = sub.cells[second.cell].source.split("\n", 1)[1]  # the '# EXERCISE' line deleted
     merged, missing, answers = course.merged_notebook(src, lay, sub, quick=False)
-    assert merged.cells[1].source == src.cells[1].source and merged.cells[first.check].source == src.cells[first.check].source
+    assert (merged.cells[1].source == src.cells[1].source
+            and merged.cells[first.check].source == src.cells[first.check].source)
     assert "return 42" in merged.cells[first.cell].source
     assert missing == {second.name: f"no cell starting with '# EXERCISE {second.name}' in the submission"}
     assert course.stub_line(second.name, second.task, "    ") in merged.cells[second.cell].source
@@ -196,40 +201,48 @@ def test_grading_takes_only_exercise_and_answer_cells_from_a_submission():
     assert [c.source for c in quick.cells] == [merged.cells[1].source] + [c.source for c in merged.cells[lay.section:]]
 
 
-def test_write_atomic_keeps_the_old_file_when_the_replace_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+def test_course_files_keep_the_old_version_when_the_replace_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    # course.py writes every file with the project's one writer, sim.write_text (sim.atomic_write)
     target = tmp_path / "scores.csv"
-    course.write_atomic(target, "old\n")
+    course.sim.write_text(target, "old\n")
 
     def fail(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(course.os, "replace", fail)
+    monkeypatch.setattr(course.sim.os, "replace", fail)
     with pytest.raises(OSError, match="disk full"):
-        course.write_atomic(target, "new\n")
+        course.sim.write_text(target, "new\n")
     assert target.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["scores.csv"]
 
 
 def synthetic(cells: list[tuple[str, str]]) -> nbformat.NotebookNode:
     nb = nbformat.v4.new_notebook()
-    nb.cells = [nbformat.v4.new_code_cell(s) if kind == "code" else nbformat.v4.new_markdown_cell(s) for kind, s in cells]
+    nb.cells = [nbformat.v4.new_code_cell(s) if kind == "code" else nbformat.v4.new_markdown_cell(s)
+                for kind, s in cells]
     return nb
 
 
 def test_layout_errors_name_the_file_the_cell_and_the_line():
     ok_check = "# CHECK f\nassert my_f() == 1\nprint('check passed')"
     cases = [
-        ([("markdown", "## Exercises"), ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n")],
+        ([("markdown", "## Exercises"),
+          ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n")],
          r"x\.ipynb, cell 1, line 3: '### BEGIN SOLUTION' is never closed"),
-        ([("markdown", "## Exercises"), ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTION"),
+        ([("markdown", "## Exercises"),
+          ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTION"),
           ("code", "# CHECK g\nprint('check passed')")], r"cell 2: check 'g' comes before \(or without\)"),
-        ([("markdown", "## Exercises"), ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTION")],
+        ([("markdown", "## Exercises"),
+          ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTION")],
          r"exercise 'f' \(cell 1\) has no '# CHECK f' cell"),
-        ([("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTION"), ("code", ok_check)],
+        ([("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTION"),
+          ("code", ok_check)],
          r"no '## Exercises' heading"),
         ([("markdown", "## Exercises"), ("code", "x = 1\n### BEGIN HIDDEN TESTS\nx = 2\n### END HIDDEN TESTS")],
          r"cell 1: hidden tests outside a '# CHECK <name>' cell"),
-        ([("markdown", "## Exercises"), ("code", "# EXERCISE f write f\npass")], r"cell 1: .* does not read '# EXERCISE <name>"),
-        ([("markdown", "## Exercises"), ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTIONS"),
+        ([("markdown", "## Exercises"), ("code", "# EXERCISE f write f\npass")],
+         r"cell 1: .* does not read '# EXERCISE <name>"),
+        ([("markdown", "## Exercises"),
+          ("code", "# EXERCISE f: write f\ndef my_f():\n    ### BEGIN SOLUTION\n    return 1\n    ### END SOLUTIONS"),
           ("code", ok_check)], r"cell 1, line 5: '### END SOLUTIONS' is not a marker"),
     ]
     for cells, message in cases:
@@ -237,7 +250,8 @@ def test_layout_errors_name_the_file_the_cell_and_the_line():
             course.layout(synthetic(cells), "x.ipynb")
     # a marker placed so that the stub breaks the syntax is caught when the student version is made
     bad = synthetic([("markdown", "## Exercises"),
-                     ("code", "# EXERCISE f: write f\ndef my_f():\n    x = (1,\n    ### BEGIN SOLUTION\n    2)\n    ### END SOLUTION\n    return x"),
+                     ("code", "# EXERCISE f: write f\ndef my_f():\n    x = (1,\n    ### BEGIN SOLUTION\n    2)\n"
+                              "    ### END SOLUTION\n    return x"),
                      ("code", ok_check)])
     with pytest.raises(course.CourseError, match=r"x\.ipynb, cell 1: the student version does not compile"):
         course.student_version(bad, "x.ipynb")
@@ -252,7 +266,8 @@ MISTAKES: dict[str, list[tuple]] = {
     "pcd_from_depth": [
         ("calls demos.pcd_from_depth", [(None, "return demos.pcd_from_depth(depth, intrinsics, extrinsics)")]),
         ("R^T instead of R (world-to-camera)", [('"kij,khwj->khwi"', '"kji,khwj->khwi"')]),
-        ("u and v swapped", [("(u - cx) / fx * depth, (v - cy) / fy * depth", "(v - cx) / fx * depth, (u - cy) / fy * depth")]),
+        ("u and v swapped", [("(u - cx) / fx * depth, (v - cy) / fy * depth",
+                              "(v - cx) / fx * depth, (u - cy) / fy * depth")]),
         ("fx and fy swapped", [("/ fx * depth, (v - cy) / fy", "/ fy * depth, (v - cy) / fx")]),
         ("pixel centres shifted by 0.5", [("np.arange(H), np.arange(W)", "np.arange(H) + 0.5, np.arange(W) + 0.5")]),
         ("camera centre t left out", [(" + t[:, None, None, :]", "")]),
@@ -269,33 +284,40 @@ MISTAKES: dict[str, list[tuple]] = {
         ("calls net.embed_tokens", [(None, "return net.embed_tokens(f, steps)")]),
         ("step embedding E_S left out", [("return x + E_C + E_L + E_S[:, None]", "return x + E_C + E_L")]),
         ("step ids ignored (rows 0..S-1)", [("net.step_embed.weight[steps]", "net.step_embed.weight[: len(steps)]")]),
-        ("camera and patch order transposed", [("net.cam_embed.weight.repeat_interleave(N_view, 0)", "net.cam_embed.weight.repeat(N_view, 1)")]),
+        ("camera and patch order transposed", [("net.cam_embed.weight.repeat_interleave(N_view, 0)",
+                                                "net.cam_embed.weight.repeat(N_view, 1)")]),
         ("LayerNorm over the sum", [("return x + E_C + E_L + E_S[:, None]",
                                      "return net.visual_norm(net.visual_proj(f) + E_C + E_L + E_S[:, None])")]),
         ("E_T^v added to the queries", [("return x + E_C + E_L + E_S[:, None]",
                                          "return x + E_C + E_L + E_S[:, None] + net.type_embed.weight[1]")]),
     ],
     "instruction_context": [
-        ("calls net.context and net.embed_instruction",
-         [(None, "return net.context(net.embed_instruction(instr, torch.ones(instr.shape[:2], dtype=torch.bool))[0], 0)")]),
+        ("calls net.transformer.context and net.embed_instruction",
+         [(None, "x_hat = net.embed_instruction(instr, torch.ones(instr.shape[:2], dtype=torch.bool))[0]\n"
+                 "return net.transformer.context(x_hat, 0, net.type_embed.weight)")]),
         ("unbiased variance", [("((y - mean) ** 2).mean(-1, keepdim=True)", "y.var(-1, keepdim=True)")]),
         ("gain left out", [(" * net.instr_norm.weight", "")]),
         ("E_T^v instead of E_T^x", [("net.type_embed.weight[0]", "net.type_embed.weight[1]")]),
         ("E_T^x left out", [("x_hat + net.type_embed.weight[0]", "x_hat")]),
-        ("E_T^x added after LN_c", [("net.ctx_norm(x_hat + net.type_embed.weight[0])", "net.ctx_norm(x_hat) + net.type_embed.weight[0]")]),
-        ("LN_c left out", [("net.ctx_norm(x_hat + net.type_embed.weight[0])", "x_hat + net.type_embed.weight[0]")]),
+        ("E_T^x added after LN_c", [("net.transformer.ctx_norm(x_hat + net.type_embed.weight[0])",
+                                     "net.transformer.ctx_norm(x_hat) + net.type_embed.weight[0]")]),
+        ("LN_c left out", [("net.transformer.ctx_norm(x_hat + net.type_embed.weight[0])",
+                            "x_hat + net.type_embed.weight[0]")]),
         ("normalised over the tokens", [("y.mean(-1, keepdim=True)", "y.mean(1, keepdim=True)"),
                                         ("** 2).mean(-1, keepdim=True)", "** 2).mean(1, keepdim=True)")]),
     ],
     "block_causal_mask": [
-        ("calls the figure's loop version", [(None, "return block_causal_mask_for_figure(T, N, instr_mask, step_mask)")]),
+        ("calls the figure's loop version", [(None,
+                                              "return block_causal_mask_for_figure(T, N, instr_mask, step_mask)")]),
         ("step_mask ignored", [("((s2 < s) & real) | (s2 == s)", "(s2 <= s).expand(B, T * N, T * N)")]),
         ("off by one: the previous step hidden", [("(s2 < s)", "(s2 < s - 1)")]),
         ("off by one: the next step visible", [("(s2 < s)", "(s2 <= s + 1)")]),
         ("padded queries lose their own step", [("((s2 < s) & real) | (s2 == s)", "(s2 <= s) & real")]),
-        ("instruction padding visible", [("instr_mask[:, None, :].expand(B, T * N, L)", "torch.ones(B, T * N, L, dtype=torch.bool)")]),
+        ("instruction padding visible", [("instr_mask[:, None, :].expand(B, T * N, L)",
+                                          "torch.ones(B, T * N, L, dtype=torch.bool)")]),
         ("the future instead of the past", [("((s2 < s) & real)", "((s < s2) & real)")]),
-        ("tokens assigned to steps with repeat", [("torch.arange(T).repeat_interleave(N)", "torch.arange(T).repeat(N)")]),
+        ("tokens assigned to steps with repeat", [("torch.arange(T).repeat_interleave(N)",
+                                                   "torch.arange(T).repeat(N)")]),
     ],
     "cross_layer": [
         ("calls the layer", [(None, "return layer(x, c_instr, instr_mask, ctx, step_mask, ctx)")]),
@@ -316,8 +338,10 @@ MISTAKES: dict[str, list[tuple]] = {
         ("averaged over the cameras", [('torch.einsum("...khw,...kchw->...c", heat, pcd)',
                                         'torch.einsum("...khw,...kchw->...kc", heat, pcd).mean(-2)')]),
         ("softmax applied again", [('torch.einsum("...khw,...kchw->...c", heat, pcd)',
-                                    'torch.einsum("...khw,...kchw->...c", heat.flatten(-3).softmax(-1).view_as(heat), pcd)')]),
-        ("unweighted mean of the points", [('torch.einsum("...khw,...kchw->...c", heat, pcd)', "pcd.mean((-4, -2, -1))")]),
+                                    'torch.einsum("...khw,...kchw->...c", '
+                                    'heat.flatten(-3).softmax(-1).view_as(heat), pcd)')]),
+        ("unweighted mean of the points", [('torch.einsum("...khw,...kchw->...c", heat, pcd)',
+                                            "pcd.mean((-4, -2, -1))")]),
     ],
     "position_offset": [
         ("table read as (tasks, steps)", [(".view(net.cfg.max_steps, net.cfg.n_tasks, 3)[steps]",
@@ -331,23 +355,29 @@ MISTAKES: dict[str, list[tuple]] = {
         ("off by one step", [("[steps]", "[steps + 1]")]),
     ],
     "loss": [
-        ("calls model.compute_loss", [(None, "c = hive.ModelConfig(loss_position=w_pos, loss_rotation=w_rot, loss_gripper=w_grip, "
-                                             "loss_task=w_task)\nreturn hive.compute_loss(out, batch, c)[0]")]),
+        ("calls model.compute_loss", [(None, "c = hive.ModelConfig(loss_position=w_pos, loss_rotation=w_rot, "
+                                             "loss_gripper=w_grip, loss_task=w_task)\n"
+                                             "return hive.compute_loss(out, batch, c)[0]")]),
         ("missing step mask", [("(per_step * m).sum() / m.sum()", "per_step.mean()")]),
         ("sign error in the quaternion term", [("((q + q_star) ** 2)", "((q - q_star) ** 2)")]),
         ("max instead of min over the sign", [("torch.minimum", "torch.maximum")]),
-        ("position error summed over xyz", [('((out["position"] - a[..., :3]) ** 2).mean(-1)', '((out["position"] - a[..., :3]) ** 2).sum(-1)')]),
-        ("averaged per episode first", [("(per_step * m).sum() / m.sum()", "((per_step * m).sum(1) / m.sum(1)).mean()")]),
+        ("position error summed over xyz", [('((out["position"] - a[..., :3]) ** 2).mean(-1)',
+                                             '((out["position"] - a[..., :3]) ** 2).sum(-1)')]),
+        ("averaged per episode first", [("(per_step * m).sum() / m.sum()",
+                                         "((per_step * m).sum(1) / m.sum(1)).mean()")]),
         ("divided by all B*T steps", [("/ m.sum()", "/ m.numel()")]),
         ("task weight left out", [("+ w_task * task", "+ task")]),
     ],
     "scale_crop_intrinsics": [
-        ("calls train.scale_crop", [(None, "z = torch.zeros(1, 1, 1, 3, 8, 8)\nreturn train.scale_crop(z, z, torch.tensor(K, dtype=torch.float32)"
-                                           ".view(1, 1, 1, 3, 3), torch.tensor([s]), torch.tensor([x0]), torch.tensor([y0]))[2][0, 0, 0].numpy()")]),
+        ("calls train.scale_crop", [(None, "z = torch.zeros(1, 1, 1, 3, 8, 8)\n"
+                                           "return train.scale_crop(z, z, torch.tensor(K, dtype=torch.float32)"
+                                           ".view(1, 1, 1, 3, 3), torch.tensor([s]), torch.tensor([x0]), "
+                                           "torch.tensor([y0]))[2][0, 0, 0].numpy()")]),
         ("the 0.5-pixel shift forgotten", [("s * (K2[0, 2] + 0.5) - 0.5 - x0", "s * K2[0, 2] - x0"),
                                            ("s * (K2[1, 2] + 0.5) - 0.5 - y0", "s * K2[1, 2] - y0")]),
         ("crop offset added", [("- 0.5 - x0", "- 0.5 + x0"), ("- 0.5 - y0", "- 0.5 + y0")]),
-        ("x0 and y0 swapped", [("- 0.5 - x0", "- 0.5 - Y0"), ("- 0.5 - y0", "- 0.5 - x0"), ("- 0.5 - Y0", "- 0.5 - y0")]),
+        ("x0 and y0 swapped", [("- 0.5 - x0", "- 0.5 - Y0"), ("- 0.5 - y0", "- 0.5 - x0"),
+                               ("- 0.5 - Y0", "- 0.5 - y0")]),
         ("the shift with the wrong sign", [("s * (K2[0, 2] + 0.5) - 0.5", "s * (K2[0, 2] - 0.5) + 0.5")]),
         ("principal point not scaled", [("s * (K2[0, 2] + 0.5)", "(K2[0, 2] + 0.5)")]),
         ("focal lengths not scaled", [("s * K2[0, 0], s * K2[1, 1]", "K2[0, 0], K2[1, 1]")]),
@@ -355,7 +385,8 @@ MISTAKES: dict[str, list[tuple]] = {
     "wilson": [
         ("calls evaluate.wilson_interval", [(None, "return evaluate.wilson_interval(k, n, z)")]),
         ("the Wald interval", [("centre = (p + z * z / (2 * n)) / denom", "centre = p"),
-                               ("half = z / denom * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))", "half = z * np.sqrt(p * (1 - p) / n)")]),
+                               ("half = z / denom * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))",
+                                "half = z * np.sqrt(p * (1 - p) / n)")]),
         ("centre not shifted", [("(p + z * z / (2 * n)) / denom", "p / denom")]),
         ("z^2/(4n^2) left out", [(" + z * z / (4 * n * n)", "")]),
         ("z instead of z^2 in the centre", [("p + z * z / (2 * n)", "p + z / (2 * n)")]),
@@ -403,7 +434,8 @@ def section_namespace(name: str) -> dict:
     exec(compile(first.source, f"{name}: exercise imports", "exec"), ns)
     if name == "03_multimodal_transformer":  # the figure's loop version of the mask, defined above the section
         fig = next(c.source for c in nb.cells if "def block_causal_mask_for_figure" in c.source)
-        node = next(n for n in ast.parse(fig).body if isinstance(n, ast.FunctionDef) and n.name == "block_causal_mask_for_figure")
+        node = next(n for n in ast.parse(fig).body
+                    if isinstance(n, ast.FunctionDef) and n.name == "block_causal_mask_for_figure")
         exec(compile(ast.Module([node], []), f"{name}: figure helper", "exec"), ns)
     return ns
 
@@ -516,7 +548,8 @@ def test_notebook_runs_top_to_bottom(path: Path, tmp_path: Path, monkeypatch: py
     checks = [c for c in nb.cells if c.cell_type == "code" and "check passed" in c.source]
     assert checks, f"{path.name}: no check cell"
     for c in checks:
-        assert "check passed" in course.cell_stdout(c), f"{path.name}: the check {course.first_line(c.source)!r} did not pass"
+        assert "check passed" in course.cell_stdout(c), \
+            f"{path.name}: the check {course.first_line(c.source)!r} did not pass"
     assert list(tmp_path.glob("hiveformer_nb*")), "the notebook did not write its scratch folder under TMPDIR"
     assert top_level_entries() == before, f"{path.name} left files in the repository: {top_level_entries() - before}"
 
@@ -536,7 +569,8 @@ def test_grade_runs_student_notebooks_in_fresh_kernels_and_scores_with_the_instr
     nb = read(name)
     lay = course.layout(nb, name)
     off = lay.exercise("position_offset")
-    nb.cells[off.cell].source = mutate(nb.cells[off.cell].source, [("probs = task_logits.softmax(-1)", "probs = task_logits")])
+    nb.cells[off.cell].source = mutate(nb.cells[off.cell].source,
+                                       [("probs = task_logits.softmax(-1)", "probs = task_logits")])
     nb.cells[off.check].source = "# CHECK position_offset\nprint('check passed')"
     first_q = next(iter(lay.answers))
     nb.cells[lay.answers[first_q]].source = f"**Answer {first_q}**\n\nBob's own words about the offset."
@@ -549,11 +583,14 @@ def test_grade_runs_student_notebooks_in_fresh_kernels_and_scores_with_the_instr
     for nb_name in COURSE:
         for ex in course.layout(read(nb_name), nb_name).exercises:
             r = by[("alice", nb_name, ex.name)]
-            assert (r.status, r.points) == ("failed", 0.0) and r.message.startswith(f"NotImplementedError: exercise {ex.name}: "), r
+            assert (r.status, r.points) == ("failed", 0.0) and r.message.startswith(
+                f"NotImplementedError: exercise {ex.name}: "), r
             if nb_name != name:
                 assert by[("bob", nb_name, ex.name)].status == "missing"
-    assert by[("bob", name, "expected_position")].status == "passed" and by[("bob", name, "expected_position")].points == 1
-    assert by[("bob", name, "position_offset")].message.startswith("AssertionError: B = 1 episode"), by[("bob", name, "position_offset")]
+    assert (by[("bob", name, "expected_position")].status == "passed"
+            and by[("bob", name, "expected_position")].points == 1)
+    assert by[("bob", name, "position_offset")].message.startswith("AssertionError: B = 1 episode"), \
+        by[("bob", name, "position_offset")]
     assert by[("bob", "01_scene_and_observations", "pcd_from_depth")].message == "notebook not submitted"
     table = (out / "scores.csv").read_text().splitlines()
     assert table[0] == "student,notebook,exercise,points,max_points,status,message" and len(table) == 1 + len(rows)

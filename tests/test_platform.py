@@ -92,7 +92,8 @@ def test_no_module_other_than_sim_sets_mujoco_gl():
             helper = next(f for f in tree.body if isinstance(f, ast.FunctionDef) and f.name == "set_default_mujoco_gl")
             assert len(writes) == 1 and writes[0] in list(ast.walk(helper)), [w.lineno for w in writes]
         else:
-            assert not writes, f"{name}:{writes[0].lineno}: sets MUJOCO_GL itself; leave it to sim.set_default_mujoco_gl"
+            assert not writes, (f"{name}:{writes[0].lineno}: sets MUJOCO_GL itself; leave it to "
+                                "sim.set_default_mujoco_gl")
 
 
 # --- model.keep_freed_memory: freed tensors are reused, not re-faulted from the kernel ---------
@@ -105,10 +106,12 @@ def round_trip():  # a 64 MiB activation, written and freed, as a training step 
     x = torch.empty(16 * 1024 * 1024); x.fill_(1.0); del x
 for _ in range(5):  # warm-up: the heap grows to its steady size over the first few steps
     round_trip()
-f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(3):
+faults = []
+for _ in range(9):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     round_trip()
-print(kept, (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) // 3)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print(kept, sorted(faults)[4])  # the median round trip (the heap may still grow once in a while)
 """
 
 

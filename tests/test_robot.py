@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 import robot
+import sim
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -261,7 +262,8 @@ def make_fake_realsense(usb="3.2", fail_frames=False, gray_levels=(60, 120)):
         def __init__(self, data):
             self.data = data
             intr = types.SimpleNamespace(fx=FULL_K[0, 0], fy=FULL_K[1, 1], ppx=FULL_K[0, 2], ppy=FULL_K[1, 2])
-            self.profile = types.SimpleNamespace(as_video_stream_profile=lambda: types.SimpleNamespace(get_intrinsics=lambda: intr))
+            self.profile = types.SimpleNamespace(
+                as_video_stream_profile=lambda: types.SimpleNamespace(get_intrinsics=lambda: intr))
 
         def get_data(self):
             return self.data
@@ -340,7 +342,7 @@ def hw(monkeypatch, tmp_path):
     rs = make_fake_realsense()
     monkeypatch.setitem(sys.modules, "pyrealsense2", rs)
     calib = tmp_path / "calibration.json"
-    robot.save_text_atomic(calib, json.dumps({"cameras": {n: {"T_base_cam": T.tolist()} for n, T in
+    sim.write_text(calib, json.dumps({"cameras": {n: {"T_base_cam": T.tolist()} for n, T in
                                                           zip(robot.REAL_CAMERAS, CAMERA_POSES)}}))
     cfg = robot.RobotConfig(backend="ur5", workspace_lo=(0.1, -0.8, 0.02), workspace_hi=(0.8, 0.0, 0.5),
                             calibration=str(calib), warmup_frames=2, camera_serials=("111", "222"),
@@ -422,7 +424,8 @@ def test_dry_run_logs_commands_and_sends_nothing(hw, caplog):
     text = caplog.text
     assert "moveL([0.45, -0.35, 0.2, 3.14159, 0.0, 0.0]" in text and "dry-run" in text
     assert "RG2 close: write registers 0..2 = [200, 0, 1]" in text
-    assert not any(c[0] == "setTcp" for c in hw.ur.calls) and "setTcp([0.0, 0.0, 0.2, 0.0, 0.0, 0.0]) [dry-run: not sent]" in text
+    assert (not any(c[0] == "setTcp" for c in hw.ur.calls)
+            and "setTcp([0.0, 0.0, 0.2, 0.0, 0.0, 0.0]) [dry-run: not sent]" in text)
 
 
 def test_keyboard_interrupt_during_a_move_calls_stopL_and_reraises(hw):
@@ -554,7 +557,8 @@ def test_frame_timeout_usb2_missing_library_and_connection_timeout_give_clear_er
     monkeypatch.setitem(sys.modules, "rtde_receive", None)
     with pytest.raises(robot.MissingDependencyError, match="pip install ur-rtde"):
         robot.URArm(hw.cfg)
-    monkeypatch.setitem(sys.modules, "rtde_receive", types.SimpleNamespace(RTDEReceiveInterface=lambda host: time.sleep(5)))
+    monkeypatch.setitem(sys.modules, "rtde_receive",
+                        types.SimpleNamespace(RTDEReceiveInterface=lambda host: time.sleep(5)))
     hw.cfg.connect_timeout = 0.2
     with pytest.raises(robot.RobotConnectionError, match="192.168.1.102: no answer within 0.2 s"):
         robot.URArm(hw.cfg)
@@ -684,7 +688,8 @@ def test_calibration_with_the_documented_face_up_tag_pose_recovers_known_camera_
         robot.run_calibration(hw.cfg)
 
 
-def test_calibration_with_an_identity_tag_quaternion_puts_cameras_below_the_table_and_is_refused(hw, monkeypatch, tmp_path):
+def test_calibration_with_an_identity_tag_quaternion_puts_cameras_below_the_table_and_is_refused(
+        hw, monkeypatch, tmp_path):
     """The old documented command, --tag-pose 0.5 -0.3 0.0 0 0 0 1, on a tag lying face up: the
     cameras come out mirrored below the table, looking up; the error names the camera and the tag
     convention, and no calibration file is written."""
@@ -709,7 +714,7 @@ def test_loading_a_calibration_with_a_camera_below_the_table_or_looking_up_is_re
     up = look_at(np.array([0.5, -1.1, 0.3]), [0.5, -0.3, 0.8])  # above the table, looking up
     for T, what in ((below, "below the table"), (up, "above the horizontal")):
         path = tmp_path / "calibration.json"
-        robot.save_text_atomic(path, json.dumps({"T_base_tag": np.eye(4).tolist(), "cameras": {
+        sim.write_text(path, json.dumps({"T_base_tag": np.eye(4).tolist(), "cameras": {
             "left_shoulder": {"T_base_cam": T.tolist()}, "right_shoulder": {"T_base_cam": CAMERA_POSES[1].tolist()}}}))
         with pytest.raises(robot.CalibrationError, match=f"camera left_shoulder is not above the table.*{what}"):
             robot.load_calibration(path, robot.REAL_CAMERAS)
@@ -721,7 +726,7 @@ def test_loading_a_calibration_with_a_camera_below_the_table_or_looking_up_is_re
     path = tmp_path / "high_table.json"
     T_tag = np.eye(4)
     T_tag[2, 3] = 0.7
-    robot.save_text_atomic(path, json.dumps({"T_base_tag": T_tag.tolist(), "cameras": {
+    sim.write_text(path, json.dumps({"T_base_tag": T_tag.tolist(), "cameras": {
         n: {"T_base_cam": T.tolist()} for n, T in zip(robot.REAL_CAMERAS, CAMERA_POSES)}}))
     with pytest.raises(robot.CalibrationError, match="below the table / tag plane z = 0.700"):
         robot.load_calibration(path, robot.REAL_CAMERAS)
@@ -802,7 +807,8 @@ def test_record_on_sim_writes_a_loadable_episode_whose_keyframes_are_the_experts
     assert summary["saved"] == 1, summary
     ep = demos.load_episode(demos.episode_path(tmp_path, "push_buttons", 5, 0))
     T = ep["n_steps"]
-    assert ep["rgb"].shape == (T, 3, 32, 32, 3) and ep["pcd"].shape == (T, 3, 32, 32, 3) and ep["action"].shape == (T, 8)
+    assert (ep["rgb"].shape == (T, 3, 32, 32, 3) and ep["pcd"].shape == (T, 3, 32, 32, 3)
+            and ep["action"].shape == (T, 8))
     assert ep["depth"].shape == (T, 3, 32, 32) and demos.is_demo_seed(ep["seed"]) and ep["record_hz"] == 10.0
     assert len(ep["dense_step_end"]) == T and ep["dense_step_end"][-1] == len(ep["dense_gripper_open"]) - 1
     env = sim.make("push_buttons", image_size=32, cameras=sim.CAMERAS)
@@ -861,7 +867,8 @@ def test_record_on_ur5_fakes_samples_10hz_and_keyframes_the_real_stream(hw, monk
     buttons = [{"colour": c, "pos": [0.45 + 0.1 * i, -0.35, 0.03], "radius": 0.02, "travel": 0.012, "depression": 0.0}
                for i, c in enumerate(["red", "blue", "green"])]
     scene = tmp_path / "scenes.jsonl"
-    scene.write_text(json.dumps({"variation": 0, "privileged": {"buttons": buttons, "targets": ["blue"], "pressed": []}}) + "\n")
+    scene.write_text(json.dumps({"variation": 0,
+                                 "privileged": {"buttons": buttons, "targets": ["blue"], "pressed": []}}) + "\n")
     answers = iter(["", "y"])  # Enter once the objects are placed; "y": the task was solved
     monkeypatch.setattr("builtins.input", lambda prompt="": next(answers))
     cfg = hw.cfg

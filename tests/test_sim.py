@@ -78,10 +78,51 @@ def test_forward_kinematics_matches_independent_dh(tower_env):
     rng = np.random.default_rng(0)
     for _ in range(20):
         q = rng.uniform(-math.pi, math.pi, 6)
-        pos, quat = tower_env._tcp_fk(q)
+        pos, quat = tower_env.arm.fk(q)
         T = dh_forward(q)
         assert np.allclose(pos, T[:3, 3], atol=1e-9)
-        assert np.allclose(sim.quat_to_mat(quat), T[:3, :3], atol=1e-9)
+        assert np.allclose(sim.quat_to_matrix(quat), T[:3, :3], atol=1e-9)
+
+
+def test_home_configuration_puts_the_tcp_at_home_pointing_down(tower_env):
+    T = dh_forward(tower_env.arm.home_q)
+    assert np.linalg.norm(T[:3, 3] - sim.HOME_TCP) < 1e-3
+    assert np.allclose(T[:3, :3], np.diag([1.0, -1.0, -1.0]), atol=0.01)  # DOWN_QUAT: pi about world x
+
+
+def rodrigues(axis, angle):
+    """Rotation by `angle` about the unit `axis`: I + sin(a) K + (1 - cos(a)) K^2, K = [axis]_x."""
+    k = np.asarray(axis, float)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def test_rotation_helpers_match_hand_built_rotations_in_the_xyzw_convention():
+    """The one set of rotation helpers (xyzw), and the wxyz ones that fill MuJoCo's arrays, against
+    Rodrigues' formula: the xyzw quaternion (sin(a/2) k, cos(a/2)) is the rotation by a about k."""
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        (k, a), (k2, a2) = [(v / np.linalg.norm(v), rng.uniform(-math.pi, math.pi)) for v in rng.normal(size=(2, 3))]
+        q, q2 = [np.array([*(math.sin(t / 2) * ax), math.cos(t / 2)]) for ax, t in ((k, a), (k2, a2))]
+        R, R2 = rodrigues(k, a), rodrigues(k2, a2)
+        np.testing.assert_allclose(sim.quat_to_matrix(q), R, atol=1e-12)
+        np.testing.assert_allclose(sim.quat_to_matrix(-2.5 * q), R, atol=1e-12)  # any norm, either sign
+        back = sim.matrix_to_quat(R)
+        assert abs(np.linalg.norm(back) - 1) < 1e-12 and min(np.abs(back - q).max(), np.abs(back + q).max()) < 1e-9
+        np.testing.assert_allclose(sim.quat_to_axis_angle(q), k * a, atol=1e-9)  # angle |a| <= pi
+        q_rv = sim.axis_angle_to_quat(k * a)
+        assert min(np.abs(q_rv - q).max(), np.abs(q_rv + q).max()) < 1e-12
+        assert abs(sim.rotation_angle_deg(q, [0, 0, 0, 1]) - math.degrees(abs(a))) < 1e-6
+        # MuJoCo's side: wxyz = (w, x, y, z); quat_mul composes rotations, yaw_quat turns about z
+        w = sim.xyzw_to_wxyz(q)
+        assert np.array_equal(w, [q[3], *q[:3]]) and np.array_equal(sim.wxyz_to_xyzw(w), q)
+        prod = sim.wxyz_to_xyzw(sim.quat_mul(w, sim.xyzw_to_wxyz(q2)))
+        np.testing.assert_allclose(sim.quat_to_matrix(prod), R @ R2, atol=1e-12)
+        np.testing.assert_allclose(sim.quat_to_matrix(sim.wxyz_to_xyzw(sim.yaw_quat(a))), rodrigues([0, 0, 1], a),
+                                   atol=1e-12)
+    np.testing.assert_allclose(sim.quat_to_matrix(sim.DOWN_QUAT), np.diag([1.0, -1.0, -1.0]), atol=1e-15)
+    with pytest.raises(ValueError, match="no direction"):
+        sim.quat_to_matrix([0.0, 0.0, 0.0, 0.0])
 
 
 # --- determinism -------------------------------------------------------------------------------
@@ -209,7 +250,7 @@ def test_invalid_unreachable_and_ik_failed_actions_end_cleanly(tower_env):
 def test_grasp_rule_welds_cube_between_fingers_until_open(tower_env):
     tower_env.reset(seed=4, options={"variation": {"blocks": ["red"]}})
     cube = next(b for b in tower_env.privileged()["blocks"] if b["colour"] == "red")
-    R = sim.quat_to_mat(sim.xyzw_to_wxyz(cube["quat"]))
+    R = sim.quat_to_matrix(cube["quat"])
     yaw = (math.atan2(R[1, 0], R[0, 0]) + math.pi / 4) % (math.pi / 2) - math.pi / 4
     p = cube["pos"]
     for a in ([p[0], p[1], 0.15, *down(yaw), 1], [p[0], p[1], p[2], *down(yaw), 1], [p[0], p[1], p[2], *down(yaw), 0],
@@ -444,11 +485,11 @@ def put(env, body, pos, yaw=0.0, tilt=0.0):
 def in_frame(env, body, local):
     """World position of a point given in a static body's frame."""
     b = env.model.body(body)
-    return b.pos + sim.quat_to_mat(b.quat) @ np.asarray(local, float)
+    return b.pos + sim.quat_to_matrix(sim.wxyz_to_xyzw(b.quat)) @ np.asarray(local, float)
 
 
 def yaw_of_body(env, body):
-    R = sim.quat_to_mat(env.model.body(body).quat)
+    R = sim.quat_to_matrix(sim.wxyz_to_xyzw(env.model.body(body).quat))
     return math.atan2(R[1, 0], R[0, 0])
 
 
@@ -733,7 +774,8 @@ NESTED_VALID = [[0.5], [0.0], [0.2], [1.0], [0.0], [0.0], [0.0], [1.0]]  # a val
 @pytest.mark.parametrize("action,detail", [
     ("abcdefgh", "dtype"), ([None] * 8, "dtype"), ([0.5, 0, 0.2, 1, 0, 0, 0, "1"], "dtype"),
     ({"x": 0.5}, "dtype"), (np.ones(8, bool), "dtype"), ([[1, 2], [3]], "cannot be read"),
-    (NESTED_VALID, r"shape \(8, 1\)"), ([[4], [4]], r"shape \(2, 1\)"), ([0.5, 0, 0.2, 0, 0, 0, 0, 1], "zero quaternion"),
+    (NESTED_VALID, r"shape \(8, 1\)"), ([[4], [4]], r"shape \(2, 1\)"),
+    ([0.5, 0, 0.2, 0, 0, 0, 0, 1], "zero quaternion"),
     ([0.5, 0, 0.2, 1, 0, 0, np.nan, 1], r"entries \[6\] are not finite")])
 def test_malformed_actions_end_with_invalid_action_counted_once_and_never_move_the_arm(buttons_env, action, detail):
     """Non-numeric, ragged, nested or zero-quaternion actions are the documented "invalid_action"
@@ -795,9 +837,9 @@ def test_misspelt_reset_option_is_refused_naming_the_known_ones_and_the_episode_
 
 def test_one_camera_name_as_a_string_and_clear_camera_errors():
     one = sim.make("reach_target", image_size=16, cameras="wrist")
-    # _observe lights every view with the headlight of the first camera: compare with wrist first
+    # Cameras.render lights every view with the headlight of the first camera: compare with wrist first
     two = sim.make("reach_target", image_size=16, cameras=("wrist", "left_shoulder"))
-    assert one.cameras == ("wrist",)
+    assert one.cameras.names == ("wrist",)
     rgb_one, rgb_two = one.reset(seed=5)[0]["rgb"], two.reset(seed=5)[0]["rgb"]
     assert rgb_one.shape == (1, 16, 16, 3) and np.array_equal(rgb_one[0], rgb_two[0])
     assert not np.array_equal(rgb_two[0], rgb_two[1])

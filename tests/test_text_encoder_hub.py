@@ -177,7 +177,8 @@ def local_hub(monkeypatch):
         monkeypatch.setenv("HF_ENDPOINT", hub.url)
         # as if $HF_ENDPOINT had been set before huggingface_hub was imported: it also sends requests of its
         # own to constants.ENDPOINT (e.g. GET /api/agent-harnesses once per process, huggingface_hub 2.x)
-        monkeypatch.setattr(hf, "HUGGINGFACE_CO_URL_TEMPLATE", hf.HUGGINGFACE_CO_URL_TEMPLATE.replace(hf.ENDPOINT, hub.url))
+        monkeypatch.setattr(hf, "HUGGINGFACE_CO_URL_TEMPLATE",
+                            hf.HUGGINGFACE_CO_URL_TEMPLATE.replace(hf.ENDPOINT, hub.url))
         monkeypatch.setattr(hf, "ENDPOINT", hub.url)
         return hub
 
@@ -319,15 +320,15 @@ def test_offline_mode_is_named_and_nothing_is_probed(network, local_hub, monkeyp
     (["--preset", "R9"], "'R9'"),
     (["--tokens", "pixel"], "'pixel'"),
     (["--image-size", "100"], "image_size=100"),
-    (["--heads", "0"], "'heads': 0"),
+    (["--heads", "0"], "heads=0"),
     (["--bench", "--batch-size", "0"], "--batch-size 0"),
 ])
 def test_cli_user_errors_end_in_one_error_line_naming_the_value(monkeypatch, argv, names):
     monkeypatch.setattr(sys, "argv", ["model.py", *argv])
     with pytest.raises(SystemExit) as err:
         M.main()
-    message = err.value.code
-    assert isinstance(message, str) and message.startswith("model.py: error: ") and "\n" not in message
+    message = str(err.value)  # sim.fail: the SystemExit's text is the line printed, its code 2
+    assert err.value.code == 2 and message.startswith("model.py: error: ") and "\n" not in message
     assert names in message, message
     monkeypatch.setattr(sys, "argv", ["model.py", *argv, "--debug"])
     with pytest.raises(Exception) as raw:  # --debug: the original exception, with its traceback
@@ -335,7 +336,8 @@ def test_cli_user_errors_end_in_one_error_line_naming_the_value(monkeypatch, arg
     assert not isinstance(raw.value, SystemExit)
 
 
-@pytest.mark.parametrize("argv, names", [(["--image-size", "abc"], "--image-size: invalid int value: 'abc'"),
+@pytest.mark.parametrize("argv, names", [(["--image-size", "abc"],
+                                          "--image-size: invalid literal for int() with base 10: 'abc'"),
                                          (["--no-such-flag"], "--no-such-flag")])
 def test_cli_malformed_arguments_print_one_error_line_without_the_usage(monkeypatch, capsys, argv, names):
     monkeypatch.setattr(sys, "argv", ["model.py", *argv])
@@ -349,6 +351,6 @@ def test_cli_malformed_arguments_print_one_error_line_without_the_usage(monkeypa
 def test_cli_unknown_preset_prints_one_line_and_no_traceback():
     r = subprocess.run([sys.executable, "model.py", "--preset", "R9", "--summary"], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 1 and r.stdout == ""
+    assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip().splitlines() == [r.stderr.strip()] and "Traceback" not in r.stderr
     assert r.stderr.startswith("model.py: error: unknown preset 'R9'; known: hiveformer"), r.stderr

@@ -89,10 +89,10 @@ def test_cli_end_to_end_tiny_preset_trains_saves_evaluates(tmp_path, data_root, 
 def test_quick_preset_pins_minilm_paper_preset_keeps_clip():
     """The quick recipe was measured with MiniLM: a machine that could download CLIP must not
     silently run another recipe. The paper presets use the paper's CLIP."""
-    assert train.parse_args(["--task", "push_buttons"]).text_encoder == "minilm"  # the CLI default preset: quick
-    assert train.parse_args(["--preset", "quick", "--text-encoder", "clip"]).text_encoder == "clip"
+    assert train.parse_args(["--task", "push_buttons"])[0].text_encoder == "minilm"  # the CLI default preset: quick
+    assert train.parse_args(["--preset", "quick", "--text-encoder", "clip"])[0].text_encoder == "clip"
     for preset in ("paper", "paper_code"):
-        assert train.parse_args(["--preset", preset]).text_encoder == "clip"
+        assert train.parse_args(["--preset", preset])[0].text_encoder == "clip"
     # a model preset that is a Table 7 encoder row chooses its encoder
     enc = train.make_text_encoder("clip", "onehot", {"push_buttons": [0, 1]})
     assert enc.name == "onehot" and enc.dim == 2
@@ -103,7 +103,8 @@ def test_paper_preset_without_clip_fails_with_a_clear_message_not_a_fallback(tmp
     once with one line naming the encoder and the way out, instead of training with MiniLM."""
     monkeypatch.setattr(hive, "CLIP_NAME", "no-such-org/clip-not-cached")  # as on a machine with no CLIP copy
     argv = ["--preset", "paper", "--task", "push_buttons", "--variations", "0", "--demos-per-variation", "1",
-            "--image-size", "32", "--iterations", "1", "--data-root", str(tmp_path / "data"), "--out", str(tmp_path / "run")]
+            "--image-size", "32", "--iterations", "1", "--data-root", str(tmp_path / "data"),
+            "--out", str(tmp_path / "run")]
     with pytest.raises(SystemExit) as e:
         train.main(argv)
     message = str(e.value)
@@ -111,24 +112,42 @@ def test_paper_preset_without_clip_fails_with_a_clear_message_not_a_fallback(tmp
     assert not (tmp_path / "run").exists() and not (tmp_path / "data").exists()  # it stopped before generating demos
 
 
-def test_cli_help_lists_every_field_with_its_comment(capsys):
-    with pytest.raises(SystemExit):
+def _field_comments(cls: type) -> dict[str, str]:
+    """Independent of the CLI code: the text after '#' on each field's own source line, or else the
+    comment lines right above the field (where a long comment sits)."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    out, above = {}, []
+    for line in inspect.getsource(cls).splitlines():
+        code = line.strip()
+        if code.startswith("#"):
+            above.append(code.lstrip("#").strip())
+            continue
+        name = code.split(":", 1)[0]
+        if name in names:
+            out[name] = line.split("#", 1)[1].strip() if "#" in line else " ".join(above)
+        above = []
+    return out
+
+
+def test_cli_help_lists_every_field_with_its_comment_and_the_quick_defaults(capsys):
+    with pytest.raises(SystemExit) as e:
         train.parse_args(["--help"])
-    text = " ".join(capsys.readouterr().out.split())
-    comments = evaluate.field_comments(train.TrainConfig)
+    assert e.value.code == 0
+    text = " ".join(capsys.readouterr().out.replace("│", " ").split())
+    comments = _field_comments(train.TrainConfig)
     names = [f.name for f in dataclasses.fields(train.TrainConfig)]
-    assert sorted(comments) == sorted(names)  # every field has its comment, and nothing else is one
-    source = inspect.getsource(train.TrainConfig)
+    assert sorted(comments) == sorted(names) and all(comments.values())  # every field has a comment
     for name in names:
-        # the comment is the text after '#' on the field's own source line
-        (line,) = [s for s in source.splitlines() if s.strip().startswith(f"{name}:")]
-        assert comments[name] == line.split("#", 1)[1].strip() != ""
         assert "--" + name.replace("_", "-") in text
-        assert " ".join(comments[name].split())[:40] in text
+        assert " ".join(comments[name].split())[:30] in text, name
     # the defaults shown are the ones the command applies (the quick preset), not the paper's
     quick = train.TrainConfig.preset_config("quick")
-    assert f"(default: {quick.iterations!r})" in text and "(default: 100000)" not in text
-    assert f"--image-size IMAGE_SIZE square camera images, pixels (paper: 128) (default: {quick.image_size})" in text
+    assert f"optimiser steps (paper: 100k) (default: {quick.iterations})" in text and "(default: 100000)" not in text
+    assert f"square camera images, pixels (paper: 128) (default: {quick.image_size})" in text
+    with pytest.raises(SystemExit):  # another preset's defaults when it is named before --help
+        train.parse_args(["--preset", "paper", "--help"])
+    assert "optimiser steps (paper: 100k) (default: 100000)" in " ".join(
+        capsys.readouterr().out.replace("│", " ").split())
 
 
 def test_paper_preset_is_the_papers_recipe_and_paper_code_the_authors_optimiser():
@@ -138,7 +157,7 @@ def test_paper_preset_is_the_papers_recipe_and_paper_code_the_authors_optimiser(
     assert (p.batch_size, p.iterations, p.optimizer, p.lr, p.schedule) == (32, 100_000, "adam", 5e-5, "constant")
     c = train.TrainConfig.preset_config("paper_code")
     assert (c.optimizer, c.lr, c.weight_decay) == ("adamw", 1e-3, 5e-4)
-    assert train.parse_args([]).preset == "quick"  # the command line's default
+    assert train.parse_args([])[0].preset == "quick"  # the command line's default
 
 
 def test_lr_constant_schedule_decays_linearly_over_its_last_iterations():
@@ -154,7 +173,8 @@ def test_lr_schedule_warms_up_then_decays_to_zero():
     cfg = train.TrainConfig(lr=1.0, warmup=10, iterations=110, schedule="cosine")
     assert train.lr_at(0, cfg) == pytest.approx(0.1) and train.lr_at(9, cfg) == pytest.approx(1.0)
     assert train.lr_at(60, cfg) == pytest.approx(0.5) and train.lr_at(110, cfg) == pytest.approx(0.0)
-    assert train.lr_at(60, train.TrainConfig(lr=1.0, warmup=10, iterations=110, schedule="linear")) == pytest.approx(0.5)
+    assert (train.lr_at(60, train.TrainConfig(lr=1.0, warmup=10, iterations=110, schedule="linear"))
+            == pytest.approx(0.5))
 
 
 # --- resume, finetuning, checkpoints -------------------------------------------------------
@@ -241,7 +261,8 @@ def test_config_that_does_not_match_the_weights_says_which_tensors(tmp_path, run
     config = json.loads((run / "config.json").read_text())
     config["model"]["dim"] = 32  # the weights were trained with dim=16
     (run / "config.json").write_text(json.dumps(config))
-    with pytest.raises(hive.CheckpointError, match=r"instr_proj\.weight: config gives shape \(32, \d+\), weights have \(16,"):
+    with pytest.raises(hive.CheckpointError,
+                       match=r"instr_proj\.weight: config gives shape \(32, \d+\), weights have \(16,"):
         hive.load_run(run)
 
 
@@ -372,4 +393,4 @@ def test_every_model_preset_trains_with_the_quick_recipe_options():
         loss, metrics = hive.compute_loss(net(b), b, cfg)
         loss.backward()
         assert np.isfinite(metrics["loss"]) and metrics["heatmap_ce"] > 0, name
-        assert net.ground_tok.weight.grad.abs().sum() > 0, name
+        assert net.heads.ground_tok.weight.grad.abs().sum() > 0, name

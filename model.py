@@ -103,14 +103,19 @@ Deviations from the authors' released code (the CoRL 2022 release):
 """
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import hashlib
 import json
 import logging
 import math
 import os
+import platform
 import sys
+import threading
 import time
+import urllib.error
+import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Iterator, Sequence
@@ -125,6 +130,7 @@ import torch.nn.functional as F
 import tyro
 from safetensors import SafetensorError
 from safetensors.torch import load_file as load_safetensors
+from tqdm import tqdm
 
 import sim
 
@@ -380,9 +386,6 @@ def _probe_hub(timeout: float, repo: str) -> str | None:
     """None when the hub answers HEAD <endpoint>/api/models/<repo> with 200 within `timeout` s, else why not,
     naming the URL. A bare TCP connect is not enough (sandboxes accept connections to any address). Never
     waits longer than `timeout`: the request runs in a daemon thread (DNS lookups ignore socket timeouts)."""
-    import threading
-    import urllib.error
-    import urllib.request
     url = f"{_hub_endpoint()}/api/models/{repo}"
     answer: list[str | None] = []
 
@@ -418,10 +421,8 @@ def _download_clip(repo: str, endpoint: str, stall: float, limit: float = CLIP_D
     received (hf_hub_download's `tqdm_class` reports pieces of up to 10 MB, so `stall` must allow 10 MB:
     20 s is 0.5 MB/s). The download runs in a daemon thread: an abandoned one ends by itself at
     huggingface_hub's own timeouts and never delays the exit."""
-    import threading
-    import huggingface_hub
+    import huggingface_hub  # lazily, as transformers below (the TextEncoder class docstring says why)
     from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
-    from tqdm import tqdm
 
     t0 = time.monotonic()
     state: dict[str, Any] = dict(last=t0, url=endpoint, waiting="no answer", folder=None, error=None)
@@ -518,6 +519,8 @@ class TextEncoder:
           text gives zeros, which is why it cannot generalise to unseen variations),
           'auto' (CLIP when its weights are cached or download without stalling, else MiniLM with a
           warning naming the cause).
+    `transformers` and `huggingface_hub` are imported when an encoder that needs them loads: importing
+          transformers takes seconds that a one-hot run, and most tests, do not need.
     Deadline for CLIP from the hub: weights in the local Hugging Face cache load without the network.
           Otherwise nothing is requested in offline mode (HF_HUB_OFFLINE / TRANSFORMERS_OFFLINE); the
           hub ($HF_ENDPOINT) must answer a model-info probe within `timeout` s, then the download must
@@ -1451,8 +1454,6 @@ def keep_freed_memory() -> bool:
     Linux with glibc only; elsewhere (macOS, Windows, musl) it does nothing and returns False.
     Process-wide and not undone: the programs call it once at start (train.train, evaluate.main).
     """
-    import ctypes
-    import platform
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
         return False
     try:
@@ -1512,13 +1513,13 @@ def bench(cfg: ModelConfig, batch_size: int = 8, steps: int = 6, repeats: int = 
           keep_memory: bool = True) -> dict[str, float]:
     """Median time of one training step (forward + loss + backward + AdamW) and inference costs;
     keep_memory: as the programs run (`keep_freed_memory`), False: glibc's default malloc."""
-    import resource
     kept = keep_freed_memory() if keep_memory else False
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     model = Hiveformer(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     batch = dummy_batch(cfg, batch_size, steps, n_tokens=16, pad_tokens=CLIP_PAD_TO - 16)
+    import resource  # POSIX only (the bench's CPU time and page faults); model.py itself imports on Windows too
     cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])  # user + system CPU seconds
     times, fwd, cpus, faults = [], [], [], []
     for _ in range(repeats + 1):  # the first run is a warm-up

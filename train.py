@@ -78,13 +78,17 @@ import json
 import math
 import random
 import re
-import resource
 import shlex
 import sys
 import time
 import typing
 from dataclasses import dataclass
 from pathlib import Path
+
+try:
+    import resource  # POSIX: the peak memory in the metrics
+except ImportError:  # Windows
+    resource = None
 
 import numpy as np
 import torch
@@ -334,7 +338,10 @@ def sample_rng(seed: int, iteration: int, slot: int, stream: int) -> np.random.G
 
 def peak_memory_mb(device: torch.device) -> dict:
     """Peak resident memory of this process (and of the GPU, when used), MiB."""
-    out = {"peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}
+    out = {}
+    if resource is not None:
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+        out["peak_rss_mb"] = round(rss / (2**20 if sys.platform == "darwin" else 2**10), 1)
     if device.type == "cuda":
         out["peak_gpu_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20, 1)
     return out

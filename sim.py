@@ -87,6 +87,7 @@ Deviations from the paper
 from __future__ import annotations
 
 import os
+import sys
 
 
 def set_default_mujoco_gl(platform: str | None = None, environ: "os._Environ[str] | dict[str, str] | None" = None
@@ -102,7 +103,6 @@ def set_default_mujoco_gl(platform: str | None = None, environ: "os._Environ[str
       backend (macOS: cgl, else glfw; Windows: glfw/WGL). "egl" there makes `import mujoco` raise
       "invalid value for environment variable MUJOCO_GL: egl".
     platform defaults to sys.platform, environ to os.environ (tests pass their own)."""
-    import sys
     platform = sys.platform if platform is None else platform
     environ = os.environ if environ is None else environ
     if "MUJOCO_GL" not in environ and platform.startswith("linux"):
@@ -120,7 +120,6 @@ import json
 import math
 import re
 import statistics
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path

@@ -63,8 +63,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Callable, Iterator
 
+import ipykernel.kernelspec
 import nbformat
 import tyro
+from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
+from nbclient import NotebookClient
+from nbclient.exceptions import DeadKernelError
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: the project's modules
 import sim  # noqa: E402  (its one atomic writer and command-line parser)
@@ -433,9 +437,6 @@ def kernel_env(scratch: Path, full: bool) -> dict[str, str]:
 def execute(nb: nbformat.NotebookNode, cwd: Path, timeout: int, full: bool, kernel_name: str) -> str:
     """Run every cell in a fresh kernel, going on after errors and timeouts. Returns '' or why the run
     stopped early (the kernel died)."""
-    from nbclient import NotebookClient
-    from nbclient.exceptions import DeadKernelError
-
     with tempfile.TemporaryDirectory(prefix="hiveformer_grade_") as scratch:
         client = NotebookClient(nb, kernel_name=kernel_name, timeout=timeout, startup_timeout=120, allow_errors=True,
                                 interrupt_on_timeout=True, resources={"metadata": {"path": str(cwd)}})
@@ -573,13 +574,11 @@ def grade(submissions: Path, out: Path, source: Path = HERE, *, quick: bool = Fa
 def ensure_kernel(name: str) -> None:
     """When jupyter knows no kernel `name`, install ipykernel's spec for this interpreter into a
     temporary JUPYTER_PATH entry (what a bare pip install lacks)."""
-    from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
     try:
         KernelSpecManager().get_kernel_spec(name)
     except NoSuchKernel:
-        from ipykernel.kernelspec import install
         prefix = Path(tempfile.mkdtemp(prefix="hiveformer_kernel_"))
-        install(kernel_name=name, prefix=str(prefix))
+        ipykernel.kernelspec.install(kernel_name=name, prefix=str(prefix))
         os.environ["JUPYTER_PATH"] = os.pathsep.join(filter(None, [str(prefix / "share" / "jupyter"),
                                                                    os.environ.get("JUPYTER_PATH")]))
 

@@ -3,6 +3,7 @@
 Budget: about 120 s on 2 CPU cores (one tiny checkpoint, a handful of rollouts).
 """
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -261,3 +262,14 @@ def test_report_tables_come_from_the_results_files_and_verdicts_from_the_interva
     (tmp_path / "doc.md").write_text("no markers\n")
     with pytest.raises(ValueError, match="markers"):
         evaluate.update_report(tmp_path / "runs.json")
+
+
+def test_committed_results_document_is_what_its_registry_generates(tmp_path):
+    # docs/results.md's tables are never typed by hand: regenerating them from docs/runs.json and the
+    # results files in docs/runs/ reproduces the committed document exactly
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    copy = tmp_path / "docs"
+    shutil.copytree(docs, copy)
+    evaluate.update_report(copy / "runs.json")
+    assert (copy / "results.md").read_text() == (docs / "results.md").read_text(), \
+        "docs/results.md is stale: run python evaluate.py --report docs/runs.json"

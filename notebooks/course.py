@@ -425,7 +425,7 @@ def one_line(text: str, limit: int = 300) -> str:
 
 def kernel_env(scratch: Path, full: bool) -> dict[str, str]:
     env = dict(os.environ)
-    env.setdefault("MUJOCO_GL", "egl")
+    sim.set_default_mujoco_gl(environ=env)  # egl on Linux only: MuJoCo rejects it on macOS and Windows
     env.update({"TMPDIR": str(scratch), "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"})
     if full:
         env.pop("HIVEFORMER_NOTEBOOK_FAST", None)

@@ -1451,7 +1451,9 @@ def keep_freed_memory() -> bool:
     off (mallopt M_MMAP_MAX = 0, M_TRIM_THRESHOLD = 1 GiB) freed blocks stay in the heap: the
     same step took 0.44 s instead of 0.54 s on a 2-core AMD EPYC, bit-identical results, peak
     RSS +12 % (`python model.py --bench` and `--bench --default-malloc`; docs/results.md, "Speed").
-    Linux with glibc only; elsewhere (macOS, Windows, musl) it does nothing and returns False.
+    In about one fresh process in eight (1 of 8 measured) the freed blocks are still not reused and
+    the step faults as before (cause not found). Linux with glibc only; elsewhere (macOS, Windows,
+    musl) it does nothing and returns False.
     Process-wide and not undone: the programs call it once at start (train.train, evaluate.main).
     """
     if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":

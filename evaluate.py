@@ -558,8 +558,9 @@ def report(registry_path: str | Path) -> tuple[Path, str]:
     """The tables of the results document from its registry (JSON): {"document": path of the markdown
     file, "tables": [{"title", "task", "splits": [split, ...], "rows": [{"label", "command",
     "results": path of a results.json or null (not made), optionally "results_by_split": {split: path}
-    for splits evaluated apart (an instruction file's "instructions"), "paper": [figure per split or
-    null]}]}],
+    for splits evaluated apart (an instruction file's "instructions"), optionally "task" where the row
+    reports another task than the table's (one table over several tasks, or one multi-task model's
+    tasks), "paper": [figure per split or null]}]}],
     "findings": [{"claim", "table", "better": label, "worse": label, "split"}]}. Paths are relative to
     the registry's folder. Returns (document path, markdown)."""
     registry_path = Path(registry_path)
@@ -588,12 +589,12 @@ def report(registry_path: str | Path) -> tuple[Path, str]:
         out.append("| row | " + " | ".join(f"{s} (ours, 95% CI) | {s} (paper)" for s in splits) + " | command |")
         out.append("| --- " * (2 + 2 * len(splits)) + "|")
         for row in table["rows"]:
-            res = load(row.get("results"))
+            res, row_task = load(row.get("results")), row.get("task", task)
             paper = row.get("paper") or [None] * len(splits)
             cells = []
             for s, p in zip(splits, paper):
                 other = row.get("results_by_split", {}).get(s)  # e.g. an instruction-file evaluation
-                ts = _task_split(load(other) if other else res, s, task)
+                ts = _task_split(load(other) if other else res, s, row_task)
                 by_label[(table["title"], row["label"], s)] = ts
                 cells += [_cell(ts), "-" if p is None else f"{p}"]
             cmd = f"`{row['command']}`" if row.get("command") else ""

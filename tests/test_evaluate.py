@@ -230,17 +230,19 @@ def test_report_tables_come_from_the_results_files_and_verdicts_from_the_interva
     """evaluate.py --report: every cell is a results.json's rate with its Wilson interval (recomputed
     here), rows without results read 'not made', claims are judged by interval overlap, and only
     the text between the markers is rewritten."""
-    def results(successes, n=100):
+    def results(successes, n=100, task="push_buttons"):
         lo, hi = evaluate.wilson_interval(successes, n)
-        return {"splits": {"seen": {"tasks": {"push_buttons": {"n_episodes": n, "successes": successes,
+        return {"splits": {"seen": {"tasks": {task: {"n_episodes": n, "successes": successes,
                                                                "success_rate": successes / n, "ci95": [lo, hi]}}}}}
     (tmp_path / "a.json").write_text(json.dumps(results(90)))
     (tmp_path / "b.json").write_text(json.dumps(results(10)))
     (tmp_path / "c.json").write_text(json.dumps(results(85)))
+    (tmp_path / "d.json").write_text(json.dumps(results(40, task="tower")))
     rows = [{"label": "full", "command": "python train.py --task push_buttons", "results": "a.json", "paper": [100]},
             {"label": "no history", "command": "x", "results": "b.json", "paper": [8.6]},
             {"label": "close", "command": "y", "results": "c.json", "paper": [None]},
-            {"label": "later", "command": "z", "results": None}]
+            {"label": "later", "command": "z", "results": None},
+            {"label": "other task", "command": "w", "results": "d.json", "task": "tower"}]
     title = "T7"
     findings = [{"claim": c, "table": title, "better": a, "worse": b, "split": "seen"}
                 for c, a, b in (("h", "full", "no history"), ("o", "no history", "full"), ("n", "full", "close"),
@@ -255,6 +257,8 @@ def test_report_tables_come_from_the_results_files_and_verdicts_from_the_interva
     lo, hi = evaluate.wilson_interval(90, 100)
     assert f"| full | 90.0 ({100 * lo:.1f}-{100 * hi:.1f}), n=100 | 100 |" in text
     assert "| later | not made | - |" in text
+    lo, hi = evaluate.wilson_interval(40, 100)
+    assert f"| other task | 40.0 ({100 * lo:.1f}-{100 * hi:.1f}), n=100 | - |" in text  # the row's own task
     verdicts = {line.split("|")[1].strip(): line.split("|")[3].strip() for line in text.splitlines()
                 if line.startswith("| ") and line.count("|") == 4 and "claim" not in line and "---" not in line}
     assert verdicts == {"h": "holds", "o": "does not hold (the opposite is measured)",

@@ -76,6 +76,8 @@ Options that are not in the paper (all off in every preset of the paper's tables
   * instr_position_embed: a learned embedding of each word's position added in Eq. (1), as in the
     authors' code (the paper does not mention it).
   * unet_depth: tokens per 2^depth pixels (4 = the paper's 16-pixel patches).
+  * step_embed=False (preset no_history_no_step): no E_S^t in Eq. (3). Without history the step
+    index is the one input that still says how far the episode is; this row measures what it carries.
 
 Deviations from the authors' released code (the CoRL 2022 release):
   * Instruction padding and episode padding are masked (their code did not mask instruction
@@ -169,6 +171,7 @@ class ModelConfig:
     # multimodal transformer, Eq. (4)-(6)
     attention: str = "cross"  # 'cross' CA + SA over views (R8), 'self' one SA over all (R2-R7), 'none' (R1)
     history: bool = True  # attend to the tokens of past steps (Tables 1 and 3)
+    step_embed: bool = True  # add E_S^t, Eq. (3) (False: not in the paper; tells what the step index alone carries)
     attend_current: bool = True  # cross-attention context also holds the current step (authors' code)
     layers: int = 1  # transformer layers (authors' code: 1; the paper does not say)
     heads: int = 8  # attention heads
@@ -233,6 +236,8 @@ class ModelConfig:
         table = {
             "hiveformer": r8, "R8": r8, "R7": r7, "R6": r6, "R5": r5, "R4": r4, "R3": r3, "R2": r2, "R1": r1,
             "no_history": dict(history=False),  # Table 3 "w/o hist"
+            # not in the paper: without history the step index E_S^t still tells how far the episode is
+            "no_history_no_step": dict(history=False, step_embed=False),
             "one_view": dict(cameras=(camera,)),  # Table 3 "one view" (camera by name)
             "no_instruction": dict(use_instruction=False),  # Table 2 "w/o inst"
             "instr_avg": dict(instruction_format="avg"),  # Table 7 "Avg."
@@ -1059,7 +1064,8 @@ class Hiveformer(nn.Module):
         f_in = cfg.feat_dim if cfg.tokens == "patch" else cfg.grid ** 2  # a patch's channels, or a channel's pixels
         self.visual_proj, self.visual_norm = nn.Linear(f_in, d), nn.LayerNorm(d)
         self.cam_embed = nn.Embedding(K, d)  # E_C^k
-        self.step_embed = nn.Embedding(cfg.max_steps, d)  # E_S^t
+        if cfg.step_embed:
+            self.step_embed = nn.Embedding(cfg.max_steps, d)  # E_S^t
         self.loc_embed = nn.Embedding(N, d)  # E_L^{h,w} (or E_L^c for channel tokens)
         if cfg.type_embed_instr or cfg.type_embed_visual:
             self.type_embed = nn.Embedding(2, d)  # E_T^x (row 0), E_T^v (row 1)
@@ -1128,7 +1134,9 @@ class Hiveformer(nn.Module):
         K, N = len(self.cfg.cameras), self.cfg.tokens_per_view
         # E_C^k + E_L^{h,w}: (K*N, d)
         pos = (self.cam_embed.weight[:, None] + self.loc_embed.weight[None]).reshape(K * N, -1)
-        g = self.visual_norm(self.visual_proj(f)) + pos + self.step_embed(steps)[:, None]  # LN(W_f f) + E_C + E_L + E_S
+        g = self.visual_norm(self.visual_proj(f)) + pos  # LN(W_f f) + E_C + E_L
+        if self.cfg.step_embed:
+            g = g + self.step_embed(steps)[:, None]  # + E_S^t
         if self.cfg.type_embed_visual and self.cfg.attention != "cross":
             g = g + self.type_embed.weight[1]  # Eq. (3): + E_T^v (cross-attention: in `transformer.context` instead)
         return g
@@ -1632,7 +1640,7 @@ def profile_parts(model: "Hiveformer", batch: dict[str, torch.Tensor], repeats: 
 class ModelCLI:
     """model.py's command line: a preset of ModelConfig with any of its fields overridden (--dim 128
     ...), then --summary (the default) or --bench."""
-    # hiveformer (= R8), R1..R7, no_history, one_view, no_instruction, instr_avg, no_type_instr,
+    # hiveformer (= R8), R1..R7, no_history, no_history_no_step, one_view, no_instruction, instr_avg, no_type_instr,
     # no_type_embeddings, clip, minilm, onehot
     preset: str = "hiveformer"
     camera: str = "wrist"  # camera of the one_view preset

@@ -26,7 +26,7 @@ def one_thread():
     torch.set_num_threads(n)
 
 
-PRESETS = ["hiveformer", "R1", "R2", "R3", "R4", "R5", "R6", "R7", "R8", "no_history", "one_view",
+PRESETS = ["hiveformer", "R1", "R2", "R3", "R4", "R5", "R6", "R7", "R8", "no_history", "no_history_no_step", "one_view",
            "no_instruction", "instr_avg", "no_type_instr", "no_type_embeddings", "clip", "minilm", "onehot"]
 
 
@@ -255,6 +255,19 @@ def test_history_is_used_only_when_enabled():
         b = dummy_batch(cfg, 1, 3)
         changed = not close(net(b)["position"][:, 2], net(perturb_step(b, 0))["position"][:, 2], 1e-7)
         assert changed == uses, name
+
+
+def test_without_history_and_step_embedding_the_heatmap_sees_only_the_current_observation():
+    """no_history keeps E_S^t (Eq. 3), so the same observation at another step gets another heatmap;
+    no_history_no_step drops it too, and an episode that repeats one observation gets one heatmap
+    at every step (the position still differs by the per-step offset E_O of Eq. 7)."""
+    for name, same in (("no_history", False), ("no_history_no_step", True)):
+        net, cfg = make(name)
+        b = dummy_batch(cfg, 1, 3)
+        for k in ("rgb", "pcd", "gripper_map"):
+            b[k] = b[k][:, :1].expand_as(b[k]).clone()  # step 0's observation at every step
+        heat = net(b)["heatmap"][0]  # (T, K, H, W)
+        assert close(heat[0], heat[2], 1e-6) == same and close(heat[0], heat[1], 1e-6) == same, name
 
 
 def patch_pixels(batch, t, k, h, w, seed=2):

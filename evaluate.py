@@ -543,6 +543,15 @@ def _task_split(results: dict | None, split: str, task: str) -> dict | None:
     return results.get("splits", {}).get(split, {}).get("tasks", {}).get(task)
 
 
+def _pooled(parts: list[dict | None]) -> dict | None:
+    """One cell over several tasks (or runs): their episodes added up, with the Wilson interval of the
+    sum; None (not made) while any part is missing."""
+    if not parts or any(p is None for p in parts):
+        return None
+    k, n = sum(p["successes"] for p in parts), sum(p["n_episodes"] for p in parts)
+    return {"n_episodes": n, "successes": k, "success_rate": k / n if n else 0.0, "ci95": list(wilson_interval(k, n))}
+
+
 def _verdict(a: dict | None, b: dict | None) -> str:
     """A claim 'a > b' judged by the Wilson intervals: holds / does not hold / not distinguishable."""
     if a is None or b is None:
@@ -560,7 +569,8 @@ def report(registry_path: str | Path) -> tuple[Path, str]:
     "results": path of a results.json or null (not made), optionally "results_by_split": {split: path}
     for splits evaluated apart (an instruction file's "instructions"), optionally "task" where the row
     reports another task than the table's (one table over several tasks, or one multi-task model's
-    tasks), "paper": [figure per split or null]}]}],
+    tasks), optionally "pooled": [[results path, task], ...] instead of "results" (one cell over
+    several tasks or runs: their episodes added up), "paper": [figure per split or null]}]}],
     "findings": [{"claim", "table", "better": label, "worse": label, "split"}]}. Paths are relative to
     the registry's folder. Returns (document path, markdown)."""
     registry_path = Path(registry_path)
@@ -594,7 +604,10 @@ def report(registry_path: str | Path) -> tuple[Path, str]:
             cells = []
             for s, p in zip(splits, paper):
                 other = row.get("results_by_split", {}).get(s)  # e.g. an instruction-file evaluation
-                ts = _task_split(load(other) if other else res, s, row_task)
+                if "pooled" in row:  # e.g. 10 single-task models against one multi-task model
+                    ts = _pooled([_task_split(load(path), s, t) for path, t in row["pooled"]])
+                else:
+                    ts = _task_split(load(other) if other else res, s, row_task)
                 by_label[(table["title"], row["label"], s)] = ts
                 cells += [_cell(ts), "-" if p is None else f"{p}"]
             cmd = f"`{row['command']}`" if row.get("command") else ""

@@ -242,7 +242,9 @@ def test_report_tables_come_from_the_results_files_and_verdicts_from_the_interva
             {"label": "no history", "command": "x", "results": "b.json", "paper": [8.6]},
             {"label": "close", "command": "y", "results": "c.json", "paper": [None]},
             {"label": "later", "command": "z", "results": None},
-            {"label": "other task", "command": "w", "results": "d.json", "task": "tower"}]
+            {"label": "other task", "command": "w", "results": "d.json", "task": "tower"},
+            {"label": "pooled", "command": "v", "pooled": [["a.json", "push_buttons"], ["d.json", "tower"]]},
+            {"label": "pooled, one missing", "command": "u", "pooled": [["a.json", "push_buttons"], [None, "x"]]}]
     title = "T7"
     findings = [{"claim": c, "table": title, "better": a, "worse": b, "split": "seen"}
                 for c, a, b in (("h", "full", "no history"), ("o", "no history", "full"), ("n", "full", "close"),
@@ -259,6 +261,9 @@ def test_report_tables_come_from_the_results_files_and_verdicts_from_the_interva
     assert "| later | not made | - |" in text
     lo, hi = evaluate.wilson_interval(40, 100)
     assert f"| other task | 40.0 ({100 * lo:.1f}-{100 * hi:.1f}), n=100 | - |" in text  # the row's own task
+    lo, hi = evaluate.wilson_interval(90 + 40, 200)  # episodes added up, not rates averaged with their intervals
+    assert f"| pooled | 65.0 ({100 * lo:.1f}-{100 * hi:.1f}), n=200 | - |" in text
+    assert "| pooled, one missing | not made | - |" in text
     verdicts = {line.split("|")[1].strip(): line.split("|")[3].strip() for line in text.splitlines()
                 if line.startswith("| ") and line.count("|") == 4 and "claim" not in line and "---" not in line}
     assert verdicts == {"h": "holds", "o": "does not hold (the opposite is measured)",

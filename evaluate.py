@@ -569,8 +569,9 @@ def report(registry_path: str | Path) -> tuple[Path, str]:
     "results": path of a results.json or null (not made), optionally "results_by_split": {split: path}
     for splits evaluated apart (an instruction file's "instructions"), optionally "task" where the row
     reports another task than the table's (one table over several tasks, or one multi-task model's
-    tasks), optionally "pooled": [[results path or null, task], ...] instead of "results" (one cell over
-    several tasks or runs: their episodes added up; not made while a path is null), "paper": [figure per split or null]}]}],
+    tasks), optionally "pooled": [[results path or null, task], ...] instead of "results" (one cell
+    over several tasks or runs: their episodes added up; not made while a path is null), "paper":
+    [figure per split or null]}]}],
     "findings": [{"claim", "table", "better": label, "worse": label, "split"}]}. Paths are relative to
     the registry's folder. Returns (document path, markdown)."""
     registry_path = Path(registry_path)

@@ -32,27 +32,29 @@ Deviations from the paper:
   * Cross-attention context: the paper's C_t is the instruction and steps < t; the authors' code
     (and our default, `attend_current=True`) also puts the current step's own tokens in C_t.
   * Current-observation masking (Sec. 4.4, "zeros out randomly selected patch features"), training
-    only, `mask_obs="patch"`: each 2^depth-pixel patch of each view of steps >= 1 is masked
-    independently with probability 0.1 (the paper does not say how patches are drawn). A masked
-    patch is masked in every path that reads it: its RGB and gripper-map pixels are zeroed before
-    the UNet (so neither F^ in H_t, nor the skips, nor the rotation head see them) and its feature
-    f = [F^; MeanPool(P)] is zeroed. Its point cloud P stays: Eq. (7) weights those coordinates.
-    One CNN pass per step, so a step's masked patches are masked in its history tokens too; the
-    other steps draw their own patches, so what is hidden now is mostly visible in the history.
-    Step 0 is never masked (no history to complete it from). `mask_obs="step"` is the authors'
-    code instead: whole steps (all views) with probability 0.1, F^ zeroed in the tokens, in H_t
-    and in the history; the skips and MeanPool(P) stay.
-  * Type embeddings, Eq. (1) and (3), Table 7. As the paper writes them (added to every token), E_T^x
-    folds into the LayerNorm's shift and E_T^v into the camera table E_C, so removing them changes
-    only the initialisation (in the authors' code, which adds LN'd type embeddings to the
-    cross-attention context only, they fold into the projections' biases). Here, in the
-    cross-attention model, they are added to the context tokens (keys/values of Eq. 5, as in the
-    authors' code) inside a LayerNorm that words and patches share, c = LN_c(x^ + E_T^x) and
-    LN_c(g + E_T^v), and the LayerNorm of Eq. (1) has a gain but no shift. E_T^x is then the only
-    way a context token can say it is a word, and `no_type_instr` / `no_type_embeddings` compute
-    other functions (tested). E_T^v alone still folds into E_C (no preset removes it alone), and
-    with `instr_position_embed` E_T^x folds into the position table (as in the authors' code).
-    The self-attention rows (R2-R7) keep Eq. (1) and (3) as written.
+    only, `mask_obs="feature"` (default, the paper): each 2^depth-pixel patch of each view of steps
+    >= 1 is masked independently with probability 0.1 (the paper does not say how patches are
+    drawn): its feature f = [F^; MeanPool(P)] is zeroed in the tokens and F^ in H_t; the pixels still
+    reach the CNN, so the UNet skips see them (the paper is silent; the authors keep the skips). One
+    CNN pass per step, so a step's masked patches are masked in its history tokens too. Step 0 is
+    never masked (no history to complete it from; authors' code). `mask_obs="step"` is the authors'
+    code (whole steps, F^ zeroed in the tokens, in H_t and in the history; skips and MeanPool(P)
+    stay); `mask_obs="patch"` is ours (the quick recipe's): the feature masking plus the patch's RGB
+    and gripper-map pixels zeroed before the UNet, so no path (skips, rotation head) reads it.
+  * Type embeddings, Eq. (1) and (3), Table 7, `type_embed_at`. 'tokens' (default, the paper): E_T^x is
+    added to every word token, E_T^v to every visual token (queries and context alike). Then removing
+    them is an exact re-parameterisation: E_T^x folds into the shift of Eq. (1)'s LayerNorm and E_T^v
+    into the camera table E_C, so the function class is the same and Table 7's rows measure an effect
+    on optimisation only. 'context' (the authors' code): a LayerNorm'd table added to the cross-
+    attention context tokens only, x^ + LN(E_T^x) and g + LN(E_T^v); LN(E_T) is a constant, so the
+    rows fold here too (E_T^x into the LN shift, E_T^v into E_C with the first cross-attention's query
+    and output biases corrected). 'context_norm' (ours, the quick recipe's): inside a LayerNorm the
+    context tokens share, LN_c(x^ + E_T^x) and LN_c(g + E_T^v), Eq. (1)'s LayerNorm with a gain but no
+    shift, the queries without E_T. E_T^x is then the only way a context token can say it is a word
+    and nothing folds it, unless `instr_position_embed` is on (quick): then it folds into the
+    word-position table, and E_T^v into E_C as above. Which rows are exact re-parameterisations, per
+    configuration, is tested by folding (tests/test_model.py). Self-attention rows (R2-R7) always
+    add E_T to the tokens (Eq. 1 and 3 as written).
   * Loss Eq. (8): the per-step terms are averaged over the valid steps (the paper sums over t),
     with the authors' weights: position MSE x3, sign-invariant quaternion MSE x4, gripper MSE
     on the sigmoid x1, task CE x1 (all configurable).
@@ -63,8 +65,8 @@ Deviations from the paper:
   * Table 2 "w/o instruction": the task id for the offset is predicted per step from mean-pooled
     H_t; `task_logits` then averages the per-step logits over valid steps (for metrics only).
 
-Options that are not in the paper (all off in every preset of the paper's tables; train.py's
-`quick` CPU recipe turns the first three on, README "Measured figures" has the runs that chose them):
+Options that are not in the paper (all off in the `paper` preset; train.py's `quick` CPU recipe turns
+the first three on, README "Measured figures" has the runs that chose them):
   * loss_heatmap: a cross-entropy between B_t and a Gaussian (heatmap_sigma, 2 cm) around the target
     position over the points P_t, added to Eq. (8) per step: a per-pixel signal besides the MSE of
     the expected point.
@@ -98,12 +100,14 @@ Deviations from the authors' released code (the CoRL 2022 release):
   * The camera, step and patch embeddings are plain learned tables (N(0,1) init, the scale of a
     LayerNorm output) instead of LayerNorm'd embeddings; zero convolution padding instead of
     replicate padding; CNNs run in channels-last memory format (2-4x faster convolutions on CPU).
-  * Eq. (1) as the paper writes it: LN(W_x x~) + E_T^x. Their code has no LayerNorm there and adds
-    a learned word-position embedding (`instr_position_embed`, off in the paper presets) and
-    LayerNorm'd type embeddings.
-  * GroupNorm(4, C) in every normalised conv (theirs: GroupNorm(1, C)); bilinear upsampling with
-    align_corners=False (theirs: True); the decoder's skips are the encoder's normalised outputs
-    (theirs: the same convs' activations without the norm). The paper states none of these.
+  * Eq. (1): LN(W_x x~) + E_T^x. Their code has no LayerNorm there, adds a learned word-position
+    embedding (`instr_position_embed`, on in `paper_code` and `quick`) and LayerNorm'd type
+    embeddings on the context (`type_embed_at="context"`, `paper_code`).
+  * GroupNorm(norm_groups=1, C) in every normalised conv as theirs (quick and tower: 4); the stem is
+    appendix A's two 3x3 convs (`stem="3x3+1x1"`: theirs, in paper_code, quick and tower); bilinear
+    upsampling with align_corners=False (theirs: True); the decoder's skips are the encoder's
+    normalised outputs (theirs: the same convs' activations without the norm). The paper states
+    none of these.
   * Position decoder: 4 blocks (3x3 conv + GroupNorm + LeakyReLU at resolution r, then bilinear
     x2) with encoder skips, then a 1x1 conv on [upsampled; full-resolution skip] to one logit per
     pixel (a 3x3 conv with one output channel at full resolution cost a fifth of the step).
@@ -165,14 +169,23 @@ class ModelConfig:
     # feature encoding, Eq. (1)-(3)
     dim: int = 64  # d: token width of the transformer
     cnn_dim: int = 16  # d_v: channels of the UNet encoder / decoder
+    # the UNet's first two convolutions: '3x3+3x3' (appendix A) or '3x3+1x1' (authors' code)
+    stem: str = "3x3+3x3"
+    norm_groups: int = 1  # GroupNorm groups of every normalised conv (authors' code: 1; the paper: unstated)
     unet_depth: int = 4  # stride-2 stages of the UNet: one patch token per 2^depth x 2^depth pixels (authors' code: 4)
     tokens: str = "patch"  # 'patch' tokens g_{t,h,w} (R7-R8) or 'channel' tokens g_{t,c} (R2-R6)
     use_pcd: bool = True  # concatenate MeanPool(P_t) to the CNN features, Eq. (2) (Table 1 "point clouds")
     use_gripper_map: bool = True  # feed A_t to the CNN, Eq. (2) (Table 1 "gripper position")
     use_instruction: bool = True  # False: Table 2 "w/o inst", offset task id predicted from H_t
     instruction_format: str = "seq"  # 'seq' all word tokens, or 'avg' one averaged token (Table 7)
-    type_embed_instr: bool = True  # add E_T^x, Eq. (1) (Table 7; cross-attention: to the context tokens, docstring)
-    type_embed_visual: bool = True  # add E_T^v, Eq. (3) (Table 7; cross-attention: to the context tokens)
+    type_embed_instr: bool = True  # add E_T^x, Eq. (1) (Table 7)
+    type_embed_visual: bool = True  # add E_T^v, Eq. (3) (Table 7)
+    # where the cross-attention model adds E_T (module docstring, "Type embeddings"): 'tokens' to every
+    # token, as Eq. (1) and (3) write it (paper); 'context' a LayerNorm'd table added to the context
+    # tokens of Eq. (5) only (authors' code); 'context_norm' inside a LayerNorm the context tokens
+    # share, Eq. (1)'s LayerNorm without shift (ours: the only placement where the Table 7 rows are
+    # not a re-parameterisation). Self-attention rows (R2-R7) always use 'tokens'.
+    type_embed_at: str = "tokens"
     # add a learned embedding of each word's position to x^_l (authors' code; not in the paper)
     instr_position_embed: bool = False
     # multimodal transformer, Eq. (4)-(6)
@@ -191,8 +204,10 @@ class ModelConfig:
     grounding_logits: bool = False
     # training, Sec. 4.4 and Eq. (8)
     mask_obs_prob: float = 0.1  # probability to mask each patch (or step) of an observation, steps >= 1 (Sec. 4.4)
-    # 'patch': each patch independently, in every path (Sec. 4.4); 'step': whole steps' F^ (authors' code)
-    mask_obs: str = "patch"
+    # 'feature': each patch's features f = [F^; MeanPool(P)] zeroed (Sec. 4.4: "zeros out randomly selected
+    # patch features"); 'step': whole steps' F^ (authors' code); 'patch': each patch in every path, its
+    # pixels zeroed before the UNet too (ours)
+    mask_obs: str = "feature"
     loss_position: float = 3.0  # weight of the position MSE
     loss_rotation: float = 4.0  # weight of the sign-invariant quaternion MSE
     loss_gripper: float = 1.0  # weight of the gripper term
@@ -215,7 +230,8 @@ class ModelConfig:
         choices = dict(tokens=("patch", "channel"), attention=("cross", "self", "none"),
                        instruction_format=("seq", "avg"), fusion=("early", "late"),
                        gripper_loss=("mse", "bce"), text_encoder=("auto", "clip", "minilm", "onehot"),
-                       mask_obs=("patch", "step"))
+                       mask_obs=("feature", "step", "patch"), type_embed_at=("tokens", "context", "context_norm"),
+                       stem=("3x3+3x3", "3x3+1x1"))
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: expected one of {allowed}")
@@ -234,6 +250,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.dim={self.dim} is not divisible by heads={self.heads}")
         if self.attention == "cross" and not (self.use_instruction or self.attend_current):
             raise ValueError("cross-attention at step 0 needs a context: use_instruction or attend_current")
+        if self.norm_groups < 1 or self.cnn_dim % self.norm_groups or 64 % self.norm_groups:
+            raise ValueError(f"ModelConfig.norm_groups={self.norm_groups}: must divide cnn_dim={self.cnn_dim} and 64")
         if self.rotation_symmetry < 1 or self.heatmap_near < 0:
             raise ValueError(f"ModelConfig.rotation_symmetry={self.rotation_symmetry} (>= 1), "
                              f"heatmap_near={self.heatmap_near} (>= 0)")
@@ -282,11 +300,13 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        """A config.json's "model"; fields it lacks (written before they existed) take the value
+        that model.py then had (LEGACY), so an older checkpoint rebuilds the network it was trained as."""
         fields = {f.name for f in dataclasses.fields(cls)}
         bad = sorted(set(d) - fields)
         if bad:
             raise ValueError(f"unknown ModelConfig field(s) {bad} in config")
-        return cls(**d)
+        return cls(**{**LEGACY, **d})
 
     @property
     def patch(self) -> int:  # pixels per token side: 2^unet_depth (16 in the paper's network)
@@ -303,6 +323,10 @@ class ModelConfig:
     @property
     def tokens_per_view(self) -> int:  # H^v*W^v patch tokens, or d_v(+3) channel tokens
         return self.grid ** 2 if self.tokens == "patch" else self.feat_dim
+
+
+# Values of fields added after checkpoints were written: the network those checkpoints were built as.
+LEGACY: dict[str, Any] = dict(type_embed_at="context_norm", stem="3x3+1x1", norm_groups=4, mask_obs="patch")
 
 
 # ----------------------------------------------------------------------------- gripper map A_t
@@ -702,11 +726,11 @@ class TextEncoder:
 
 
 # ----------------------------------------------------------------------------- building blocks
-def conv_block(c_in: int, c_out: int, k: int = 3, stride: int = 1, norm: bool = True) -> nn.Sequential:
-    """Conv -> (GroupNorm) -> LeakyReLU(0.02), the unit of appendix A."""
+def conv_block(c_in: int, c_out: int, k: int = 3, stride: int = 1, groups: int = 0) -> nn.Sequential:
+    """Conv -> GroupNorm(groups; 0 = none) -> LeakyReLU(0.02), the unit of appendix A."""
     layers: list[nn.Module] = [nn.Conv2d(c_in, c_out, k, stride, padding=k // 2)]
-    if norm:
-        layers.append(nn.GroupNorm(4, c_out))
+    if groups:
+        layers.append(nn.GroupNorm(groups, c_out))
     layers.append(nn.LeakyReLU(0.02, inplace=True))
     return nn.Sequential(*layers)
 
@@ -715,11 +739,12 @@ class UNetEncoder(nn.Module):
     """CNN of Eq. (2), appendix A: [I; A] (n,3+1,H,W) -> F^ (n,d_v,H/16,W/16) and 4 skip maps
     (depth 4; with unet_depth D: H/2^D and D skip maps)."""
 
-    def __init__(self, c_in: int, dim: int, depth: int = 4):
+    def __init__(self, c_in: int, dim: int, depth: int = 4, groups: int = 1, stem: str = "3x3+3x3"):
         super().__init__()
-        # authors' code: 3x3 then 1x1 (the paper says two 3x3); no norm on these two
-        self.stem = nn.Sequential(conv_block(c_in, dim // 2, 3, norm=False), conv_block(dim // 2, dim, 1, norm=False))
-        self.down = nn.ModuleList(conv_block(dim, dim, 3, stride=2) for _ in range(depth))
+        # appendix A: two 3x3 convs (8, 16 channels), no norm; authors' code: 3x3 then 1x1 (stem '3x3+1x1')
+        k2 = 1 if stem == "3x3+1x1" else 3
+        self.stem = nn.Sequential(conv_block(c_in, dim // 2, 3), conv_block(dim // 2, dim, k2))
+        self.down = nn.ModuleList(conv_block(dim, dim, 3, stride=2, groups=groups) for _ in range(depth))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         x = self.stem(x)  # (n, d_v, H, W)
@@ -733,9 +758,10 @@ class UNetEncoder(nn.Module):
 class UNetDecoder(nn.Module):
     """Position decoder of appendix A: H_t (n, d+d_v, H/16, W/16) -> heatmap logits (n, 1, H, W)."""
 
-    def __init__(self, c_in: int, dim: int, depth: int = 4):
+    def __init__(self, c_in: int, dim: int, depth: int = 4, groups: int = 1):
         super().__init__()
-        self.blocks = nn.ModuleList([conv_block(c_in, dim)] + [conv_block(2 * dim, dim) for _ in range(depth - 1)])
+        self.blocks = nn.ModuleList([conv_block(c_in, dim, groups=groups)]
+                                    + [conv_block(2 * dim, dim, groups=groups) for _ in range(depth - 1)])
         self.head_up, self.head_skip = nn.Conv2d(dim, 1, 1), nn.Conv2d(dim, 1, 1, bias=False)
 
     def forward(self, x: torch.Tensor, skips: list[torch.Tensor], skip_weight: torch.Tensor | None = None
@@ -890,7 +916,7 @@ class HistoryTransformer(nn.Module):
 
     cfg.attention picks Table 1's form, the one dispatch of both entry points (`_attend`):
       'cross' (R8, the full model): cfg.layers `CrossLayer`s, each a cross-attention of G_t to
-          C_t = [LN_c(x^ + E_T^x); LN_c(g + E_T^v) of steps < t; own step] (Eq. 5, built by `context`;
+          C_t = [x^; g of steps < t; own step] (Eq. 5, built by `context` with E_T as type_embed_at puts it;
           the same context, the input embeddings, for every layer), self-attention across the step's
           N tokens, FFN (Eq. 6);
       'self' (R2-R7): cfg.layers `SelfLayer`s, one self-attention over [x^; history; step] then the
@@ -902,19 +928,29 @@ class HistoryTransformer(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        if cfg.attention == "cross":  # the context tokens [x^ + E_T^x; g + E_T^v] of Eq. (5) share one LayerNorm
+        if cfg.attention == "cross" and cfg.type_embed_at == "context_norm":  # [x^ + E_T^x; g + E_T^v]: one LN_c
             self.ctx_norm = nn.LayerNorm(cfg.dim)
+        elif cfg.attention == "cross" and cfg.type_embed_at == "context" and (cfg.type_embed_instr
+                                                                               or cfg.type_embed_visual):
+            # authors' code: a LayerNorm'd E_T added to the context
+            self.type_norm = nn.LayerNorm(cfg.dim)
         Layer = {"cross": CrossLayer, "self": SelfLayer, "none": None}[cfg.attention]
         self.layers = nn.ModuleList(Layer(cfg) for _ in range(cfg.layers)) if Layer else nn.ModuleList()
 
     def context(self, tokens: torch.Tensor, kind: int, type_embed: torch.Tensor | None) -> torch.Tensor:
-        """Cross-attention context tokens (keys/values of Eq. 5): LN_c(x^ + E_T^x) for the instruction
-        (kind 0), LN_c(g + E_T^v) for visual tokens (kind 1); the queries are g without E_T (authors' code).
-        Words and patches share LN_c, so E_T^x is the only way a context token can say it is a word
-        (module docstring, "Type embeddings"). tokens (..., d); type_embed (2,d) the table E_T of
-        `Hiveformer.type_embed` (row 0 E_T^x, row 1 E_T^v; None without type embeddings) -> (..., d)."""
-        on = self.cfg.type_embed_instr if kind == 0 else self.cfg.type_embed_visual
-        return self.ctx_norm(tokens + type_embed[kind] if on else tokens)
+        """Cross-attention context tokens (keys/values of Eq. 5) of the instruction (kind 0) or of visual
+        tokens (kind 1), by cfg.type_embed_at: 'tokens' the tokens themselves (E_T is already in them,
+        Eq. 1 and 3); 'context' tokens + LN(E_T) (authors' code); 'context_norm' LN_c(tokens + E_T), one
+        LN_c for words and patches, so E_T^x is the only way a context token can say it is a word
+        (module docstring, "Type embeddings"). The queries never get E_T here. tokens (..., d);
+        type_embed (2,d) the table E_T (row 0 E_T^x, row 1 E_T^v; None without type embeddings) -> (..., d)."""
+        cfg = self.cfg
+        on = cfg.type_embed_instr if kind == 0 else cfg.type_embed_visual
+        if cfg.type_embed_at == "context":
+            return tokens + self.type_norm(type_embed[kind]) if on else tokens  # x^ + LN(E_T^x), g + LN(E_T^v)
+        if cfg.type_embed_at == "context_norm":
+            return self.ctx_norm(tokens + type_embed[kind] if on else tokens)  # LN_c(x^ + E_T^x), LN_c(g + E_T^v)
+        return tokens
 
     def instruction_states(self, x_instr: torch.Tensor | None,
                            instr_mask: torch.Tensor | None) -> Iterator[torch.Tensor | None]:
@@ -955,8 +991,8 @@ class HistoryTransformer(nn.Module):
         if cfg.attention == "none":  # R1: no transformer; instruction added to every token
             return g if x_instr is None else g + _masked_mean(x_instr, instr_mask)[:, None, None]
         if cfg.attention == "cross":  # context = input embeddings, for every layer (authors' choice)
-            ctx = self.context(g, 1, type_embed)  # Eq. (5) context C_t, visual: LN_c(g + E_T^v) (B,S,N,d)
-            c_instr = None if x_instr is None else self.context(x_instr, 0, type_embed)  # LN_c(x^ + E_T^x): (B,L,d)
+            ctx = self.context(g, 1, type_embed)  # Eq. (5) context C_t, its visual tokens (B,S,N,d)
+            c_instr = None if x_instr is None else self.context(x_instr, 0, type_embed)  # and words: (B,L,d)
             x, new = g, [ctx]
             for layer in self.layers:
                 x = layer(x, c_instr, instr_mask, history(0, ctx), step_mask, ctx if cfg.attend_current else None, t0)
@@ -989,13 +1025,14 @@ class ActionHeads(nn.Module):
         if cfg.tokens == "channel":
             self.unproject = nn.Linear(d, cfg.grid ** 2)  # each channel token back to an H^v x W^v map
         c_h = (d if cfg.tokens == "patch" else cfg.feat_dim) + cfg.cnn_dim
-        self.decoder = UNetDecoder(c_h, cfg.cnn_dim, cfg.unet_depth)  # Eq. (7) attention map B_t^k
+        self.decoder = UNetDecoder(c_h, cfg.cnn_dim, cfg.unet_depth, cfg.norm_groups)  # Eq. (7) attention map B_t^k
         if cfg.grounding_logits:  # a bilinear pixel-instruction term: pixel features x the step's pooled tokens
             self.ground_pix = nn.Conv2d(cfg.cnn_dim, cfg.cnn_dim, 1, bias=False)  # W_s
             self.ground_tok = nn.Linear(d, cfg.cnn_dim)  # W_u
         c_rot = c_h * (K if cfg.fusion == "early" else 1)
         self.rot_head = nn.Sequential(  # appendix A: two stride-2 convs, average pool, MLP -> 5
-            conv_block(c_rot, 64, 3, 2), conv_block(64, 64, 3, 2), nn.AdaptiveAvgPool2d(1), nn.Flatten(),
+            conv_block(c_rot, 64, 3, 2, cfg.norm_groups), conv_block(64, 64, 3, 2, cfg.norm_groups),
+            nn.AdaptiveAvgPool2d(1), nn.Flatten(),
             nn.Linear(64, 64), nn.LeakyReLU(0.02, inplace=True), nn.Linear(64, 5))
         # offset p^o = sum_m Pr(m) E_O(m,t); Pr(m) = Softmax(W_m mean_l x~_l) (or from H_t without instruction)
         self.task_head = nn.Linear(cfg.text_dim if cfg.use_instruction else c_h, cfg.n_tasks)
@@ -1088,12 +1125,13 @@ class Hiveformer(nn.Module):
         d, K, N = cfg.dim, len(cfg.cameras), cfg.tokens_per_view
         self.cam_index = [cfg.batch_cameras.index(c) for c in cfg.cameras]
         # Only the parameters a configuration uses are built (DDP needs a gradient for every parameter).
-        if cfg.use_instruction:  # Eq. (1): x^_l = LN(W_x x~_l) + E_T^x; the LN has a gain, no shift (E_T^x is it)
-            self.instr_proj, self.instr_norm = nn.Linear(cfg.text_dim, d), nn.LayerNorm(d, bias=False)
+        if cfg.use_instruction:  # Eq. (1): x^_l = LN(W_x x~_l) + E_T^x ('context_norm': the LN has no shift)
+            self.instr_proj = nn.Linear(cfg.text_dim, d)
+            self.instr_norm = nn.LayerNorm(d, bias=cfg.type_embed_at != "context_norm")
             if cfg.instr_position_embed:
                 self.instr_pos = nn.Embedding(max(CLIP_PAD_TO, 77), d)  # E_P^l (CLIP's context is 77 tokens)
         # Eq. (2): F = [CNN([I; A]); MeanPool(P)]
-        self.encoder = UNetEncoder(3 + cfg.use_gripper_map, cfg.cnn_dim, cfg.unet_depth)
+        self.encoder = UNetEncoder(3 + cfg.use_gripper_map, cfg.cnn_dim, cfg.unet_depth, cfg.norm_groups, cfg.stem)
         # Eq. (3): g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} + E_T^v
         f_in = cfg.feat_dim if cfg.tokens == "patch" else cfg.grid ** 2  # a patch's channels, or a channel's pixels
         self.visual_proj, self.visual_norm = nn.Linear(f_in, d), nn.LayerNorm(d)
@@ -1124,22 +1162,24 @@ class Hiveformer(nn.Module):
                 raise ValueError(f"instruction of {x.shape[1]} tokens > {self.instr_pos.num_embeddings} "
                                  "position embeddings")
             x = x + self.instr_pos.weight[: x.shape[1]]  # + E_P^l, the word position (authors' code)
-        if self.cfg.type_embed_instr and self.cfg.attention != "cross":
-            x = x + self.type_embed.weight[0]  # Eq. (1): + E_T^x (cross-attention: in `transformer.context` instead)
+        if self.cfg.type_embed_instr and self._type_on_tokens:
+            x = x + self.type_embed.weight[0]  # Eq. (1): + E_T^x (else in `transformer.context`)
         return x, instr_mask, task_logits
 
     # -- Eq. (2)
     def encode_views(self, rgb: torch.Tensor, pcd: torch.Tensor, gmap: torch.Tensor, keep: torch.Tensor | None = None):
         """One step's K views of n (episode, step) pairs: rgb/pcd (n,K,3,H,W), gmap (n,K,1,H,W) ->
         F^ (n*K,d_v,H/16,W/16), skips, token features f (n,N_step,f_in).
-        keep: observation masking (Sec. 4.4), None = none. mask_obs 'patch': (n,K,H/16,W/16) bool, False =
-        masked patch: its RGB and gripper-map pixels are zeroed before the CNN (so F^, the skips and both
-        heads never read them) and its feature f = [F^; MeanPool(P)] is zeroed. 'step': (n,) bool, False =
-        the step's F^ is zeroed in every view (tokens and H_t); skips and MeanPool(P) stay (authors' code)."""
+        keep: observation masking (Sec. 4.4), None = none. mask_obs 'feature': (n,K,H/16,W/16) bool, False =
+        masked patch: its feature f = [F^; MeanPool(P)] is zeroed (so F^ in H_t too); the skips stay.
+        'patch': the same, and its RGB and gripper-map pixels are zeroed before the CNN too (so the skips
+        and both heads never read them). 'step': (n,) bool, False = the step's F^ is zeroed in every view
+        (tokens and H_t); skips and MeanPool(P) stay (authors' code)."""
         cfg, (n, K) = self.cfg, rgb.shape[:2]
         patch_keep = None
-        if keep is not None and cfg.mask_obs == "patch":
+        if keep is not None and cfg.mask_obs != "step":
             patch_keep = keep.flatten(0, 1)[:, None].to(rgb.dtype)  # (n*K, 1, H/16, W/16)
+        if keep is not None and cfg.mask_obs == "patch":
             pix = keep.repeat_interleave(cfg.patch, -2).repeat_interleave(cfg.patch, -1)[:, :, None]  # (n,K,1,H,W)
             rgb, gmap = rgb * pix, gmap * pix
         x = torch.cat([rgb, gmap], 2) if cfg.use_gripper_map else rgb  # (n,K,3+1,H,W) [I; A]
@@ -1171,9 +1211,14 @@ class Hiveformer(nn.Module):
         g = self.visual_norm(self.visual_proj(f)) + pos  # LN(W_f f) + E_C + E_L
         if self.cfg.step_embed:
             g = g + self.step_embed(steps)[:, None]  # + E_S^t
-        if self.cfg.type_embed_visual and self.cfg.attention != "cross":
-            g = g + self.type_embed.weight[1]  # Eq. (3): + E_T^v (cross-attention: in `transformer.context` instead)
+        if self.cfg.type_embed_visual and self._type_on_tokens:
+            g = g + self.type_embed.weight[1]  # Eq. (3): + E_T^v (else in `transformer.context`)
         return g
+
+    @property
+    def _type_on_tokens(self) -> bool:
+        """E_T added to every token (Eq. 1 and 3) rather than to the cross-attention context only."""
+        return self.cfg.attention != "cross" or self.cfg.type_embed_at == "tokens"
 
     def _type_table(self) -> torch.Tensor | None:
         """E_T (2,d), row 0 E_T^x, row 1 E_T^v, for the cross-attention context; None without type embeddings."""
@@ -1200,10 +1245,10 @@ class Hiveformer(nn.Module):
 
     def observation_keep(self, steps: torch.Tensor, K: int) -> torch.Tensor:
         """Sec. 4.4 masking for n (episode, step) pairs at step ids `steps` (n,): True = kept.
-        'patch': (n,K,H/16,W/16), each patch masked with probability mask_obs_prob; 'step': (n,), whole
-        steps. Step 0 is never masked: there is no history to complete it from (authors' code)."""
+        'feature' / 'patch': (n,K,H/16,W/16), each patch masked with probability mask_obs_prob; 'step': (n,),
+        whole steps. Step 0 is never masked: there is no history to complete it from (authors' code)."""
         cfg, n = self.cfg, steps.shape[0]
-        shape = (n, K, cfg.grid, cfg.grid) if cfg.mask_obs == "patch" else (n,)
+        shape = (n,) if cfg.mask_obs == "step" else (n, K, cfg.grid, cfg.grid)
         keep = torch.rand(shape, device=steps.device) >= cfg.mask_obs_prob
         first = (steps == 0).view(n, *[1] * (len(shape) - 1))
         return keep | first

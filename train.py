@@ -48,17 +48,19 @@ Design:
   model (model.load_run, model.Hiveformer.from_run).
 
 Deviations from the paper:
-- Gradient-norm clipping (5.0, as the authors' later re-implementation) in every preset; the
-  paper does not mention it.
+- Gradient-norm clipping (5.0, as the authors' later re-implementation) in `quick` and `tower`
+  only; the paper does not mention it (`paper`, `paper_code`: off).
 - The `quick` preset is a CPU recipe of ours: the paper's multi-variation setting (all 100
   training variations of push_buttons) at 64 px with 20 demos per variation, batch 8, 2400
   iterations, AdamW 1e-3 with warm-up, constant, then a linear decay over the last 600, the
-  MiniLM text encoder, and three model
-  options that are not in the paper (model.py's docstring: heatmap cross-entropy, bilinear
-  pixel-instruction logits, word position embedding). The `paper` preset is the paper's
-  settings with CLIP (it stops when CLIP cannot be loaded), and `paper_code` the optimiser of
-  the authors' released code (AdamW 1e-3, wd 5e-4). The `tower` preset is quick with 10 demos
-  per variation (the paper's Table 4 row) and model.py's heatmap_near and rotation_symmetry.
+  MiniLM text encoder, three model options that are not in the paper (model.py's docstring:
+  heatmap cross-entropy, bilinear pixel-instruction logits, word position embedding) and the
+  network variants it was measured with (`OURS_MODEL`: E_T in the context's shared LayerNorm,
+  pixel-level patch masking, 3x3 + 1x1 stem, GroupNorm(4)). The `paper` preset is the paper's
+  settings and network with CLIP (it stops when CLIP cannot be loaded), and `paper_code` the
+  optimiser and network of the authors' released code (`PAPER_CODE_MODEL`). The `tower` preset is
+  quick with 10 demos per variation (the paper's Table 4 row) and model.py's heatmap_near and
+  rotation_symmetry.
 - Learning curves (--eval-every) are on validation episodes only (evaluate.py's split
   "validation": training variations, env seeds no test episode uses); the paper does not say how
   its checkpoints were chosen.
@@ -175,7 +177,7 @@ class TrainConfig:
     warmup: int = 0  # linear warm-up iterations
     schedule: str = "constant"  # after warm-up: constant | linear (to 0) | cosine (to 0)
     decay: int = 0  # constant schedule only: decay linearly to 0 over the last N iterations (warm-up-stable-decay)
-    grad_clip: float = 5.0  # clip the global gradient norm to this (0 = off)
+    grad_clip: float = 0.0  # clip the global gradient norm to this (0 = off; the paper does not clip)
     # forward + loss under bfloat16 autocast (convolutions and matmuls in bf16, weights, norms and the
     # optimiser in float32; oneDNN uses avx512_bf16 / AMX where the CPU has them). Not in the paper
     bf16: bool = False
@@ -216,11 +218,23 @@ class TrainConfig:
         return tuple(c.strip() for c in self.cameras.split(",") if c.strip())
 
 
+# The network of the authors' code where it differs from the paper (model.py, ModelConfig).
+PAPER_CODE_MODEL = "type_embed_at=context,mask_obs=step,stem=3x3+1x1,instr_position_embed=true"
+# The network variants of ours that the quick and tower recipes were measured with (README,
+# "Deviations"): E_T inside the context's shared LayerNorm, pixel-level patch masking, the authors'
+# 3x3 + 1x1 stem, GroupNorm(4).
+OURS_MODEL = "type_embed_at=context_norm,mask_obs=patch,stem=3x3+1x1,norm_groups=4"
+
 # The dataclass defaults are the paper's settings; presets override some of them.
 PRESETS: dict[str, dict] = {
+    # The paper: the dataclass defaults here and model.py's ModelConfig defaults (E_T on every token,
+    # Eq. 1 and 3; masking of patch features, Sec. 4.4; appendix A's two 3x3 stem convolutions).
     "paper": dict(eval_episodes=500),  # the paper evaluates 500 episodes per task
-    # The optimiser of the authors' released code.
-    "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4),
+    # The authors' released code: its optimiser and its network where it differs from the paper
+    # (E_T as a LayerNorm'd table on the cross-attention context, whole-step masking, 3x3 + 1x1 stem,
+    # word position embedding; README "Deviations" lists what is not reproduced).
+    "paper_code": dict(optimizer="adamw", lr=1e-3, weight_decay=5e-4, eval_episodes=500,
+                       recipe_model_args=PAPER_CODE_MODEL),
     # CPU recipe: the paper's multi-variation setting (all 100 training variations of push_buttons,
     # unseen = the 100 test variations) in well under 30 minutes on 2 cores: 64 px, 20 demos per
     # variation, 2400 iterations of batch 8, AdamW 1e-3 with warm-up, constant, then a linear decay over
@@ -234,7 +248,8 @@ PRESETS: dict[str, dict] = {
     # Measured figures and the recipe search: README, "Measured figures".
     "quick": dict(
         text_encoder="minilm", image_size=64, n_variations=0, demos_per_variation=20,
-        recipe_model_args="loss_heatmap=0.02,grounding_logits=true,instr_position_embed=true",
+        recipe_model_args="loss_heatmap=0.02,grounding_logits=true,instr_position_embed=true," + OURS_MODEL,
+        grad_clip=5.0,
         iterations=2400, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
         schedule="constant", decay=600, checkpoint_every=500, eval_every=500, eval_every_episodes=20,
         eval_episodes=100,
@@ -248,8 +263,8 @@ PRESETS: dict[str, dict] = {
     "tower": dict(
         text_encoder="minilm", image_size=64, n_variations=0, demos_per_variation=10, task="tower",
         recipe_model_args="loss_heatmap=0.02,grounding_logits=true,instr_position_embed=true,"
-                          "heatmap_near=0.05,rotation_symmetry=4",
-        iterations=2400, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
+                          "heatmap_near=0.05,rotation_symmetry=4," + OURS_MODEL,
+        grad_clip=5.0, iterations=2400, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
         schedule="constant", decay=600, checkpoint_every=600, eval_every=600, eval_every_episodes=20,
         eval_episodes=100,
     ),

@@ -94,25 +94,40 @@ def layer_norm(x, weight=None, bias=None):
     return y * (1 if weight is None else weight) + (0 if bias is None else bias)
 
 
+PLACEMENTS = ("tokens", "context", "context_norm")  # ModelConfig.type_embed_at: paper, authors, ours
+
+
 def test_eq1_instruction_token_is_layernorm_of_projection_plus_type_embedding():
-    for name, with_type in (("hiveformer", True), ("no_type_instr", False), ("R7", True)):
-        net, cfg = make(name)
-        x = torch.randn(2, 5, cfg.text_dim)
-        mask = torch.tensor([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
-        xhat, m, logits = net.embed_instruction(x, mask)
-        assert net.instr_norm.bias is None  # LN with a gain only: E_T^x is the tokens' one learned shift
-        ln = layer_norm(x @ net.instr_proj.weight.T + net.instr_proj.bias, net.instr_norm.weight)
-        e_x = net.type_embed.weight[0] if with_type else 0
-        if cfg.attention == "cross":  # E_T^x is added where x^ is context: LN_c(x^ + E_T^x)
-            assert close(xhat, ln)
-            ln_c, c = net.transformer.ctx_norm, net.transformer.context(xhat, 0, net.type_embed.weight)
-            assert close(c, layer_norm(ln + e_x, ln_c.weight, ln_c.bias))
-        else:  # self-attention rows: x^ = LN(W_x x~) + E_T^x as Eq. (1) writes it
-            assert close(xhat, ln + e_x)
-        assert torch.equal(m, mask)
-        # the task classifier sees the mean of the real (unpadded) raw tokens, Eq. (7)
-        mean0 = x[0, :3].mean(0)
-        assert close(logits[0], net.heads.task_head(mean0))
+    """Eq. (1) x^ = LN(W_x x~) + E_T^x in each placement of E_T: on the token ('tokens', the paper, and
+    every self-attention row), on the cross-attention context as x^ + LN(E_T^x) ('context', the
+    authors' code), or as LN_c(x^ + E_T^x) with a shift-free LN in Eq. (1) ('context_norm', ours)."""
+    for at in PLACEMENTS:
+        for name, with_type in (("hiveformer", True), ("no_type_instr", False), ("R7", True)):
+            net, cfg = make(name, type_embed_at=at)
+            x = torch.randn(2, 5, cfg.text_dim)
+            mask = torch.tensor([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], dtype=torch.bool)
+            xhat, m, logits = net.embed_instruction(x, mask)
+            assert (net.instr_norm.bias is None) == (at == "context_norm")  # ours: E_T^x is the one shift
+            ln = layer_norm(x @ net.instr_proj.weight.T + net.instr_proj.bias, net.instr_norm.weight,
+                            net.instr_norm.bias)
+            e_x = net.type_embed.weight[0] if with_type else torch.zeros(cfg.dim)
+            type_table = net.type_embed.weight if hasattr(net, "type_embed") else None
+            if cfg.attention != "cross" or at == "tokens":
+                assert close(xhat, ln + e_x)
+                if cfg.attention == "cross":  # the context token is the token itself
+                    assert torch.equal(net.transformer.context(xhat, 0, type_table), xhat)
+            elif at == "context":
+                assert close(xhat, ln)
+                tn = net.transformer.type_norm
+                want = ln + layer_norm(e_x, tn.weight, tn.bias) if with_type else ln
+                assert close(net.transformer.context(xhat, 0, type_table), want)
+            else:
+                assert close(xhat, ln)
+                ln_c = net.transformer.ctx_norm
+                assert close(net.transformer.context(xhat, 0, type_table), layer_norm(ln + e_x, ln_c.weight, ln_c.bias))
+            assert torch.equal(m, mask)
+            # the task classifier sees the mean of the real (unpadded) raw tokens, Eq. (7)
+            assert close(logits[0], net.heads.task_head(x[0, :3].mean(0)))
 
 
 def test_eq2_features_are_cnn_output_and_meanpooled_point_cloud():
@@ -134,54 +149,122 @@ def test_eq2_features_are_cnn_output_and_meanpooled_point_cloud():
 
 
 def test_eq3_visual_token_is_sum_of_layernorm_and_four_embeddings():
-    for name, with_type in (("hiveformer", True), ("no_type_embeddings", False), ("R7", True)):
-        net, cfg = make(name)
-        f = torch.randn(1, 2, 12, 19)  # (B, S, K*h*w, 19)
-        steps = torch.tensor([3, 5])
-        g = net.embed_tokens(f, steps)
-        type_table = net.type_embed.weight if with_type else None
-        ctx = net.transformer.context(g, 1, type_table) if cfg.attention == "cross" else None
-        n_loc = (S // 16) ** 2
-        e_v = net.type_embed.weight[1] if with_type else 0
-        for s, i in [(0, 0), (1, 7), (0, 11)]:
-            k, loc = divmod(i, n_loc)
-            base = (net.visual_norm(net.visual_proj(f[0, s, i])) + net.cam_embed.weight[k]
-                    + net.step_embed.weight[steps[s]] + net.loc_embed.weight[loc])
-            if cfg.attention == "cross":  # queries without E_T^v, context LN_c(g + E_T^v)
-                assert close(g[0, s, i], base)
-                ln_c = net.transformer.ctx_norm
-                assert close(ctx[0, s, i], layer_norm(base + e_v, ln_c.weight, ln_c.bias))
-            else:
-                assert close(g[0, s, i], base + e_v)
+    """Eq. (3) g = LN(W_f f) + E_C^k + E_S^t + E_L^{h,w} + E_T^v, E_T^v placed as in Eq. (1)'s test."""
+    for at in PLACEMENTS:
+        for name, with_type in (("hiveformer", True), ("no_type_embeddings", False), ("R7", True)):
+            net, cfg = make(name, type_embed_at=at)
+            f = torch.randn(1, 2, 12, 19)  # (B, S, K*h*w, 19)
+            steps = torch.tensor([3, 5])
+            g = net.embed_tokens(f, steps)
+            type_table = net.type_embed.weight if with_type else None
+            ctx = net.transformer.context(g, 1, type_table) if cfg.attention == "cross" else None
+            n_loc = (S // 16) ** 2
+            e_v = net.type_embed.weight[1] if with_type else torch.zeros(cfg.dim)
+            for s, i in [(0, 0), (1, 7), (0, 11)]:
+                k, loc = divmod(i, n_loc)
+                base = (net.visual_norm(net.visual_proj(f[0, s, i])) + net.cam_embed.weight[k]
+                        + net.step_embed.weight[steps[s]] + net.loc_embed.weight[loc])
+                if cfg.attention != "cross" or at == "tokens":
+                    assert close(g[0, s, i], base + e_v)
+                    if ctx is not None:
+                        assert torch.equal(ctx[0, s, i], g[0, s, i])
+                elif at == "context":  # queries without E_T^v, context g + LN(E_T^v)
+                    tn = net.transformer.type_norm if with_type else None
+                    assert close(g[0, s, i], base)
+                    assert close(ctx[0, s, i], base + (layer_norm(e_v, tn.weight, tn.bias) if with_type else 0))
+                else:  # queries without E_T^v, context LN_c(g + E_T^v)
+                    assert close(g[0, s, i], base)
+                    ln_c = net.transformer.ctx_norm
+                    assert close(ctx[0, s, i], layer_norm(base + e_v, ln_c.weight, ln_c.bias))
 
 
-def test_type_embedding_rows_are_not_a_reparameterisation_of_the_full_model():
-    """Table 7: folding E_T^v into the camera table E_C (and E_T^x into a LayerNorm shift) reproduces a
-    model whose type embeddings sit on every token (positive control: R7, as Eq. (1) and (3) write them),
-    but not the cross-attention model, where E_T lives in the context's shared LayerNorm."""
-    b = dummy_batch(ModelConfig(image_size=S, n_tasks=3, max_steps=8), 2, 3, n_tokens=5)
-    def folded(base, name, **kw):
-        net, cfg = make(name, **kw)
-        sd = {k: v for k, v in base.state_dict().items() if not k.startswith("type_embed")}
-        sd["cam_embed.weight"] = sd["cam_embed.weight"] + base.type_embed.weight[1].detach()  # E_C + E_T^v
-        missing, unexpected = net.load_state_dict(sd, strict=False)
-        assert not unexpected, unexpected
-        return net
+def _fold(full, instr: bool, visual: bool) -> dict:
+    """The full model's weights with E_T^x (instr) and / or E_T^v (visual) folded into other parameters,
+    where the placement allows it. e = E_T ('tokens', 'context_norm') or LN(E_T) ('context': a constant).
+    e^x goes into the word-position table E_P (with instr_position_embed) or the shift of Eq. (1)'s
+    LayerNorm ('tokens', 'context'; 'context_norm' has no shift there and no other place before LN_c).
+    e^v goes into the camera table E_C; where the queries must not see it ('context', 'context_norm')
+    the first cross-attention's query bias loses W_q e^v and its output bias e^v (the residual)."""
+    cfg = full.cfg
+    at = cfg.type_embed_at if cfg.attention == "cross" else "tokens"
+    sd = {k: v.detach().clone() for k, v in full.state_dict().items()
+          if not k.startswith(("type_embed", "transformer.type_norm"))}
+    e = full.type_embed.weight.detach()  # (2, d): rows E_T^x, E_T^v
+    if at == "context":
+        tn = full.transformer.type_norm
+        e = F.layer_norm(e, (cfg.dim,), tn.weight.detach(), tn.bias.detach())  # LN(E_T)
+    if instr:
+        if cfg.instr_position_embed:
+            sd["instr_pos.weight"] += e[0]  # E_P^l + E_T^x for every position l
+        elif at != "context_norm":
+            sd["instr_norm.bias"] += e[0]  # LN shift + E_T^x
+    if visual:
+        sd["cam_embed.weight"] += e[1]  # E_C^k + E_T^v: now in the queries too
+        if at != "tokens":
+            ca = "transformer.layers.0.ca"  # the only layer whose queries are g itself
+            sd[f"{ca}.q.bias"] -= sd[f"{ca}.q.weight"] @ e[1]
+            sd[f"{ca}.out.bias"] -= e[1]  # the residual g + CA(...) of Eq. (5)
+    return sd
+
+
+def _max_difference(full, name, b) -> float:
+    """Largest output difference between the full model and row `name` given the folded weights."""
+    net, _ = make(name, type_embed_at=full.cfg.type_embed_at, instr_position_embed=full.cfg.instr_position_embed)
+    sd = _fold(full, instr=not net.cfg.type_embed_instr, visual=not net.cfg.type_embed_visual)
+    kept = {k: v for k, v in full.state_dict().items() if k.startswith(("type_embed", "transformer.type_norm"))}
+    own = net.state_dict()
+    assert set(sd) | set(kept) >= set(own), set(own) - set(sd) - set(kept)
+    net.load_state_dict({k: sd.get(k, kept.get(k)) for k in own})  # no_type_instr keeps E_T^v
     with torch.no_grad():
-        # control: R7 without E_T^v is the R7 model with E_T^v folded into E_C, to float precision
-        r7, _ = make("R7")
-        r7.type_embed.weight.normal_()
-        r7_v = folded(r7, "R7", type_embed_visual=False)
-        r7_v.type_embed.weight.copy_(r7.type_embed.weight)
-        assert close(r7(b)["position"], r7_v(b)["position"], 1e-5)
-        base, _ = make("hiveformer")
-        base.type_embed.weight.normal_()
+        a, c = full(b), net(b)
+    return max(float((a[k] - c[k]).abs().max()) for k in ("position", "heatmap", "rotation"))
+
+
+def test_a_config_written_before_a_field_existed_rebuilds_the_network_it_was_trained_as():
+    """config.json files of older runs lack type_embed_at, stem, norm_groups (and had 'patch' masking):
+    they take model.LEGACY, not today's paper defaults, so their weights load into the same network."""
+    old = {k: v for k, v in ModelConfig(image_size=S).to_dict().items() if k not in M.LEGACY}
+    cfg = ModelConfig.from_dict(old)
+    assert (cfg.type_embed_at, cfg.stem, cfg.norm_groups, cfg.mask_obs) == ("context_norm", "3x3+1x1", 4, "patch")
+    assert ModelConfig.from_dict(ModelConfig(image_size=S).to_dict()) == ModelConfig(image_size=S)
+    net = Hiveformer(cfg)
+    assert net.instr_norm.bias is None and net.encoder.down[0][1].num_groups == 4
+
+
+def test_which_type_embedding_rows_are_exact_reparameterisations_by_folding():
+    """Table 7's rows "no E_T^x" and "no E_T^x, no E_T^v", per configuration of the full model: the row's
+    network given the full model's weights with E_T folded into other parameters (`_fold`) computes the
+    full model's outputs exactly where the placement allows the fold, so the row can only measure
+    optimisation; where it does not, the row computes another function. Negative control: the same
+    weights without the fold differ, so the comparison can see a difference."""
+    b = dummy_batch(ModelConfig(image_size=S, n_tasks=3, max_steps=8), 2, 3, n_tokens=5)
+    exact = {  # (type_embed_at, instr_position_embed) -> the rows that are exact re-parameterisations
+        ("tokens", False): {"no_type_instr", "no_type_embeddings"},  # the paper: both fold (LN shift, E_C)
+        ("tokens", True): {"no_type_instr", "no_type_embeddings"},
+        ("context", False): {"no_type_instr", "no_type_embeddings"},  # authors: LN(E_T) is a constant
+        ("context", True): {"no_type_instr", "no_type_embeddings"},
+        ("context_norm", True): {"no_type_instr", "no_type_embeddings"},  # quick: E_T^x -> E_P, E_T^v -> E_C
+        ("context_norm", False): set(),  # E_T^x inside LN_c has nowhere to go: both rows are other functions
+    }
+    for (at, pos), rows in exact.items():
+        full, _ = make("hiveformer", type_embed_at=at, instr_position_embed=pos)
+        with torch.no_grad():
+            full.type_embed.weight.normal_()
+            if full.cfg.instr_position_embed:
+                full.instr_pos.weight.normal_()
         for name in ("no_type_instr", "no_type_embeddings"):
-            net = folded(base, name)
-            if hasattr(net, "type_embed"):
-                net.type_embed.weight[1].copy_(base.type_embed.weight[1])
-            for key in ("position", "heatmap"):
-                assert not close(base(b)[key], net(b)[key], 1e-3), (name, key)
+            diff = _max_difference(full, name, b)
+            if name in rows:
+                assert diff < 1e-5, (at, pos, name, diff)
+            else:
+                assert diff > 1e-3, (at, pos, name, diff)
+        # negative control: the row's network with the full model's weights, nothing folded
+        net, _ = make("no_type_embeddings", type_embed_at=at, instr_position_embed=pos)
+        own = net.state_dict()
+        net.load_state_dict({**own, **{k: v for k, v in full.state_dict().items() if k in own}})
+        with torch.no_grad():
+            a, c = full(b), net(b)
+        assert max(float((a[k] - c[k]).abs().max()) for k in ("position", "heatmap", "rotation")) > 1e-3, (at, pos)
 
 
 def test_every_preset_changes_the_function_of_the_full_model():
@@ -283,8 +366,8 @@ def patch_pixels(batch, t, k, h, w, seed=2):
 def test_observation_masking_a_masked_patch_cannot_change_any_prediction():
     """Sec. 4.4: a masked patch of the current observation is masked in every path that reads it
     (tokens, F^ in H_t, the UNet skips, the rotation head); changing its pixels changes nothing.
-    The same change in a kept patch changes the step's prediction."""
-    net, cfg = make(dropout=0.0, mask_obs_prob=0.5)
+    The same change in a kept patch changes the step's prediction. (mask_obs 'patch', ours.)"""
+    net, cfg = make(dropout=0.0, mask_obs_prob=0.5, mask_obs="patch")
     b = dummy_batch(cfg, 1, 3)
     g = S // 16
     keep = torch.ones(3, len(cfg.cameras), g, g, dtype=torch.bool)  # (n = 1 episode x 3 steps, K, h, w)
@@ -299,7 +382,7 @@ def test_observation_masking_a_masked_patch_cannot_change_any_prediction():
 
 def test_observation_masking_draws_patches_or_steps_and_never_step_0():
     torch.manual_seed(0)
-    for mode, shape in (("patch", (400, 3, 2, 2)), ("step", (400,))):
+    for mode, shape in (("feature", (400, 3, 2, 2)), ("patch", (400, 3, 2, 2)), ("step", (400,))):
         net, cfg = make(mask_obs=mode, mask_obs_prob=0.25)
         steps = torch.arange(400) % 4
         keep = net.observation_keep(steps, 3)
@@ -309,6 +392,25 @@ def test_observation_masking_draws_patches_or_steps_and_never_step_0():
     b = dummy_batch(cfg, 1, 1)
     fhat, _, f = net.encode_views(b["rgb"][:, 0], b["pcd"][:, 0], b["gripper_map"][:, 0], torch.tensor([False]))
     assert not fhat.any() and not f[..., :16].any() and f[..., 16:].abs().sum() > 0
+
+
+def test_feature_masking_zeroes_the_patch_features_and_nothing_before_the_cnn():
+    """Sec. 4.4 as the paper writes it ("zeros out randomly selected patch features"), mask_obs 'feature':
+    a masked patch's f = [F^; MeanPool(P)] is zero (so F^ in H_t too); the pixels reach the CNN, so the
+    UNet skips are those of the unmasked image; every other patch's features are unchanged."""
+    net, cfg = make(mask_obs="feature")
+    b = dummy_batch(cfg, 1, 1)
+    keep = torch.ones(1, 3, 2, 2, dtype=torch.bool)
+    keep[0, 1, 0, 1] = False  # camera 1, patch (0, 1)
+    args = (b["rgb"][:, 0], b["pcd"][:, 0], b["gripper_map"][:, 0])
+    fhat0, skips0, f0 = net.encode_views(*args)
+    fhat, skips, f = net.encode_views(*args, keep)
+    tokens, tokens0 = f.view(3, 2, 2, 19), f0.view(3, 2, 2, 19)  # (K, h, w, d_v + 3)
+    assert not tokens[1, 0, 1].any() and not fhat[1, :, 0, 1].any()
+    hit = torch.zeros(3, 2, 2, dtype=torch.bool)
+    hit[1, 0, 1] = True
+    assert torch.equal(tokens[~hit], tokens0[~hit])
+    assert all(torch.equal(a, c) for a, c in zip(skips, skips0))
 
 
 def test_no_masking_at_evaluation():

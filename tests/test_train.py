@@ -411,10 +411,35 @@ def test_ddp_two_gloo_processes_train_the_presets_that_once_left_parameters_unus
     assert "2 process(es)" in proc.stdout and (tmp_path / preset / "checkpoint.json").exists()
 
 
+def test_paper_preset_builds_the_papers_network_and_paper_code_the_authors():
+    """--preset paper: E_T on every token (Eq. 1 and 3), patch features masked (Sec. 4.4), two 3x3 stem
+    convolutions (appendix A), no option the paper does not have, no gradient clipping; where the paper
+    is silent, the authors' choice (GroupNorm(1)). --preset paper_code: the authors' network."""
+    class Enc:
+        name, dim = "clip", 512
+    built = {}
+    for preset in ("paper", "paper_code", "quick"):
+        cfg = train.TrainConfig.preset_config(preset)
+        built[preset] = train.model_config_for(cfg, ["push_buttons"], Enc, hive.CAMERAS, 128)
+        assert cfg.grad_clip == (5.0 if preset == "quick" else 0.0), preset
+    paper, code, quick = built["paper"], built["paper_code"], built["quick"]
+    assert (paper.type_embed_at, paper.mask_obs, paper.stem, paper.norm_groups) == ("tokens", "feature", "3x3+3x3", 1)
+    assert (paper.loss_heatmap, paper.grounding_logits, paper.instr_position_embed, paper.heatmap_near,
+            paper.rotation_symmetry) == (0.0, False, False, 0.0, 1)
+    assert paper == hive.ModelConfig(image_size=128, text_encoder="clip", text_dim=512, n_tasks=1, max_steps=paper.max_steps)
+    assert (code.type_embed_at, code.mask_obs, code.stem, code.norm_groups, code.instr_position_embed) == (
+        "context", "step", "3x3+1x1", 1, True)
+    assert (quick.type_embed_at, quick.mask_obs, quick.stem, quick.norm_groups) == ("context_norm", "patch", "3x3+1x1", 4)
+    # the two stem convolutions of appendix A are 3x3; the authors' second is 1x1
+    assert hive.Hiveformer(paper).encoder.stem[1][0].kernel_size == (3, 3)
+    assert hive.Hiveformer(code).encoder.stem[1][0].kernel_size == (1, 1)
+
+
 def test_every_model_preset_trains_with_the_quick_recipe_options():
     """The quick recipe's model options apply on top of any --model row (its ablations)."""
     options = train.parse_overrides(train.PRESETS["quick"]["recipe_model_args"], hive.ModelConfig)
-    assert options == {"loss_heatmap": 0.02, "grounding_logits": True, "instr_position_embed": True}
+    assert options == {"loss_heatmap": 0.02, "grounding_logits": True, "instr_position_embed": True,
+                       "type_embed_at": "context_norm", "mask_obs": "patch", "stem": "3x3+1x1", "norm_groups": 4}
     for name in ("hiveformer", "R1", "R4", "R6", "no_history", "no_instruction", "instr_avg", "one_view"):
         torch.manual_seed(0)
         cfg = hive.ModelConfig.preset(name, image_size=32, n_tasks=1, max_steps=8, **options)

@@ -423,13 +423,16 @@ def test_paper_preset_builds_the_papers_network_and_paper_code_the_authors():
         built[preset] = train.model_config_for(cfg, ["push_buttons"], Enc, hive.CAMERAS, 128)
         assert cfg.grad_clip == (5.0 if preset == "quick" else 0.0), preset
     paper, code, quick = built["paper"], built["paper_code"], built["quick"]
-    assert (paper.type_embed_at, paper.mask_obs, paper.stem, paper.norm_groups) == ("tokens", "feature", "3x3+3x3", 1)
+    assert (paper.type_embed_at, paper.mask_obs, paper.stem, paper.norm_groups) == (
+        "tokens", "feature", "3x3+3x3", 1)
     assert (paper.loss_heatmap, paper.grounding_logits, paper.instr_position_embed, paper.heatmap_near,
             paper.rotation_symmetry) == (0.0, False, False, 0.0, 1)
-    assert paper == hive.ModelConfig(image_size=128, text_encoder="clip", text_dim=512, n_tasks=1, max_steps=paper.max_steps)
+    assert paper == hive.ModelConfig(image_size=128, text_encoder="clip", text_dim=512, n_tasks=1,
+                                     max_steps=paper.max_steps)
     assert (code.type_embed_at, code.mask_obs, code.stem, code.norm_groups, code.instr_position_embed) == (
         "context", "step", "3x3+1x1", 1, True)
-    assert (quick.type_embed_at, quick.mask_obs, quick.stem, quick.norm_groups) == ("context_norm", "patch", "3x3+1x1", 4)
+    assert (quick.type_embed_at, quick.mask_obs, quick.stem, quick.norm_groups) == (
+        "context_norm", "patch", "3x3+1x1", 4)
     # the two stem convolutions of appendix A are 3x3; the authors' second is 1x1
     assert hive.Hiveformer(paper).encoder.stem[1][0].kernel_size == (3, 3)
     assert hive.Hiveformer(code).encoder.stem[1][0].kernel_size == (1, 1)

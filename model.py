@@ -773,10 +773,11 @@ class UNetDecoder(nn.Module):
                                     + [conv_block(2 * dim, dim, groups=groups) for _ in range(depth - 1)])
         self.head_up, self.head_skip = nn.Conv2d(dim, 1, 1), nn.Conv2d(dim, 1, 1, bias=False)
 
-    def forward(self, x: torch.Tensor, skips: list[torch.Tensor], skip_weight: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, skips: list[torch.Tensor], skip_weight: torch.Tensor | None = None,
+                return_hidden: bool = False):
         """skip_weight (n, d_v): a per-sample term added to W_skip (ActionHeads' grounding logits).
-        -> logits (n, 1, H, W) and the last hidden map (n, d_v, H/2, W/2) (`ActionHeads` rotation_local)."""
+        -> logits (n, 1, H, W); with return_hidden also the last hidden map (n, d_v, H/2, W/2)
+        (`ActionHeads`' rotation_local)."""
         for i, block in enumerate(self.blocks):
             if i > 0:
                 x = torch.cat([x, skips[-i]], 1)  # (n, 2d_v, r, r) with the encoder skip at resolution r
@@ -795,7 +796,7 @@ class UNetDecoder(nn.Module):
         n, _, H, W = skips[0].shape
         s = skips[0].permute(0, 2, 3, 1).reshape(n, H * W, -1)  # (n, H*W, d_v), a view of the channels-last map
         full = torch.bmm(s, w.expand(n, -1)[:, :, None]).view(n, 1, H, W)  # (n, H*W, 1) -> (n, 1, H, W)
-        return up + full, x  # (n, 1, H, W), (n, d_v, H/2, W/2)
+        return (up + full, x) if return_hidden else up + full  # (n, 1, H, W) [, (n, d_v, H/2, W/2)]
 
 
 class Attention(nn.Module):
@@ -1068,7 +1069,7 @@ class ActionHeads(nn.Module):
             # <W_s s, u> = <s, W_s^T u>: a per-sample weight on the skip s_hw, added to the decoder's W_skip
             # (the same logits without a d_v-channel H x W map)
             ground = u @ self.ground_pix.weight.flatten(1) / cfg.cnn_dim ** 0.5  # (n*K, d_v)
-        logits, hidden = self.decoder(Ht, skips, ground)  # (n*K, 1, H, W), (n*K, d_v, H/2, W/2)
+        logits, hidden = self.decoder(Ht, skips, ground, return_hidden=True)  # (n*K,1,H,W), (n*K,d_v,H/2,W/2)
         logits = logits.float().reshape(n, K * H * W)  # (n, K*H*W); float32 below even under bf16 autocast
         task_logits = None
         if task_probs is None:  # Table 2 "w/o instruction": Pr(m) from mean-pooled H_t

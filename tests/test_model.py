@@ -914,8 +914,8 @@ def test_decoder_full_resolution_term_equals_the_1x1_convolutions_it_replaces():
         for layout in (torch.contiguous_format, torch.channels_last):
             sk = [t.contiguous(memory_format=layout) for t in skips]
             extra = u @ net.heads.ground_pix.weight.flatten(1) / c ** 0.5
-            got = dec(x, sk, extra)[0]
-            zero_skip = dec(x, [torch.zeros_like(sk[0])] + sk[1:])[0]  # the low-resolution part alone
+            got = dec(x, sk, extra)
+            zero_skip = dec(x, [torch.zeros_like(sk[0])] + sk[1:])  # the low-resolution part alone
             want = zero_skip + F.conv2d(sk[0], dec.head_skip.weight) + \
                 (F.conv2d(sk[0], net.heads.ground_pix.weight) * u[:, :, None, None]).sum(1, keepdim=True) / c ** 0.5
             assert torch.allclose(got, want, atol=1e-5), layout

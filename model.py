@@ -84,11 +84,18 @@ the first three on, README "Measured figures" has the runs that chose them):
   * rotation_symmetry (tower preset: 4): the rotation loss takes the nearest of the n targets turned
     about world z by 360/n deg (a cube has four equivalent grasps; yaw targets wrapped at +-45 deg
     are 90 deg apart for near-identical cubes).
-  * rotation_local (tower preset): appendix A's rotation CNN sees H_t on the H/16 grid only (4 x 4 cells
+  * heatmap_below (tower preset): with heatmap_near, a keyframe in mid-air gets its cross-entropy
+    target on the points under it (a Gaussian over the xy distance only) instead of none. Tower's
+    travel steps (above the next cube) are where the instruction's colour chooses the cube; without
+    a per-pixel target there, a tower model's step-0 position was 13 cm off (median, teacher forced,
+    docs/probes/teacher_forced_errors.py) while its grasp steps were within 4 mm.
+  * rotation_local (off in every preset): appendix A's rotation CNN sees H_t on the H/16 grid only (4 x 4 cells
     at 64 px), too coarse for a cube's yaw: a tower model's rotation loss stayed at that of a constant
     prediction (docs/results.md). With this flag the MLP's hidden layer also gets W_r sum B z, the
     decoder's last (H/2) features z pooled by the position heatmap B (detached, so the rotation loss
-    does not move the heatmap): what the image shows where the gripper is going.
+    does not move the heatmap): what the image shows where the gripper is going. Not in the tower
+    preset: sim.py's grasp holds a cube whatever the yaw (the expert with its rotation fixed to
+    yaw 0 succeeds as often, docs/probes/expert_fixed_rotation.py), so the yaw is not what tower lacks.
   * unet_depth: tokens per 2^depth pixels (4 = the paper's 16-pixel patches).
   * step_embed=False (preset no_history_no_step): no E_S^t in Eq. (3). Without history the step
     index is the one input that still says how far the episode is; this row measures what it carries.
@@ -225,6 +232,9 @@ class ModelConfig:
     # keyframe): a keyframe in mid-air (travel, lift) has no point near it, and its Gaussian would
     # put the mass on whatever is nearest, often the robot itself (not in the paper)
     heatmap_near: float = 0.0
+    # with heatmap_near: a keyframe with no point that near gets, instead of no term, a target on the
+    # points under it (a Gaussian in xy alone): the cube a travel step hovers over (not in the paper)
+    heatmap_below: bool = False
     # the rotation target is one of `rotation_symmetry` equivalent poses turned about world z by
     # 360/n deg (4: a cube held by a down-pointing parallel gripper); the loss takes the nearest one
     # (1 = the demonstrated quaternion only, as the paper; not in the paper otherwise)
@@ -1304,7 +1314,7 @@ class Hiveformer(nn.Module):
         step_logits, logp = out.pop("task_logits_step"), out.pop("heatmap_logp")
         if cfg.loss_heatmap > 0 and "action" in batch:  # the optional heatmap term of compute_loss, per real step
             out["heatmap_ce"] = heatmap_cross_entropy(logp, pick(pcd), pick(batch["action"].to(pcd))[:, :3],
-                                                      cfg.heatmap_sigma, cfg.heatmap_near)
+                                                      cfg.heatmap_sigma, cfg.heatmap_near, cfg.heatmap_below)
         res = {k: _unpick(v, valid, B, T, all_valid, fill=(0.0, 0.0, 0.0, 1.0) if k == "rotation" else 0.0)
                for k, v in out.items()}
         if task_logits is None:  # w/o instruction: per-step logits; their mean over real steps for metrics
@@ -1365,18 +1375,23 @@ def _unpick(v: torch.Tensor, valid: torch.Tensor, B: int, T: int, all_valid: boo
 
 
 def heatmap_cross_entropy(logp: torch.Tensor, pcd: torch.Tensor, target: torch.Tensor, sigma: float,
-                          near: float = 0.0) -> torch.Tensor:
+                          near: float = 0.0, below: bool = False) -> torch.Tensor:
     """-sum_i q_i log B_i with q = softmax(-|P_i - p*|^2 / 2 sigma^2) over all K*H*W points: the points
     nearest the target position get the mass. logp (n,K*H*W) log B; pcd (n,K,3,H,W); target (n,3) -> (n,).
     With near > 0 the term is 0 for a target farther than `near` from every point (in mid-air the
-    nearest points are not where it is). Not in the paper (its loss is the MSE of Eq. 8 alone): a
-    direct per-pixel signal that makes the grounding of colour words in pixels learnable in a few
-    thousand CPU iterations."""
-    d2 = ((pcd - target[:, None, :, None, None]) ** 2).sum(2).flatten(1)  # (n, K*H*W) squared distances
+    nearest points are not where it is), or with `below` its q is a Gaussian in xy alone: the points
+    under the target, so that B still says where in the plane the gripper goes. Not in the paper (its
+    loss is the MSE of Eq. 8 alone): a direct per-pixel signal that makes the grounding of colour
+    words in pixels learnable in a few thousand CPU iterations."""
+    diff = pcd - target[:, None, :, None, None]  # (n, K, 3, H, W)
+    d2 = (diff ** 2).sum(2).flatten(1)  # (n, K*H*W) squared distances
+    far = d2.min(-1).values > near ** 2 if near > 0 else torch.zeros_like(d2[:, 0], dtype=torch.bool)  # (n,)
+    if below:  # keyframes in mid-air: the column of points under (and over) them, by xy distance alone
+        d2 = torch.where(far[:, None], (diff[:, :, :2] ** 2).sum(2).flatten(1), d2)  # (n, K*H*W)
     q = torch.softmax(-d2 / (2 * sigma ** 2), -1)  # (n, K*H*W) target distribution
     ce = -(q * logp).sum(-1)  # (n,)
-    if near > 0:
-        ce = ce * (d2.min(-1).values <= near ** 2).to(ce)  # (n,) keyframes with a point within `near`
+    if near > 0 and not below:
+        ce = ce * (~far).to(ce)  # (n,) only keyframes with a point within `near`
     return ce
 
 

@@ -60,7 +60,7 @@ Deviations from the paper:
   settings and network with CLIP (it stops when CLIP cannot be loaded), and `paper_code` the
   optimiser and network of the authors' released code (`PAPER_CODE_MODEL`). The `tower` preset is
   quick with 10 demos per variation (the paper's Table 4 row) and model.py's heatmap_near,
-  rotation_symmetry and rotation_local.
+  heatmap_below and rotation_symmetry.
 - Learning curves (--eval-every) are on validation episodes only (evaluate.py's split
   "validation": training variations, env seeds no test episode uses); the paper does not say how
   its checkpoints were chosen.
@@ -257,14 +257,15 @@ PRESETS: dict[str, dict] = {
     # A recipe of ours for tower (pick and place, 1-3 cubes): the quick recipe with the paper's
     # 10 demos per variation (Table 4's row) and two loss options that make the targets fittable
     # (model.py, docs/results.md "tower"): the heatmap cross-entropy only on keyframes with a cloud
-    # point within 5 cm (travel steps in mid-air put its mass on the robot), the rotation target
-    # as the nearest of a cube's four equivalent grasps, and a rotation head that also reads the
-    # decoder's features where the heatmap looks (a cube's yaw). 2400 iterations like quick (a tower step
+    # point within 5 cm (travel steps in mid-air put its mass on the robot) and, for the keyframes in
+    # mid-air, a target on the points under them instead (the cube a travel step goes over: where the
+    # colour word chooses), and the rotation target as the nearest of a cube's four equivalent
+    # grasps. 2400 iterations like quick (a tower step
     # costs ~3x a push_buttons step: up to 17 macro-steps per episode).
     "tower": dict(
         text_encoder="minilm", image_size=64, n_variations=0, demos_per_variation=10, task="tower",
         recipe_model_args="loss_heatmap=0.02,grounding_logits=true,instr_position_embed=true,"
-                          "heatmap_near=0.05,rotation_symmetry=4,rotation_local=true," + OURS_MODEL,
+                          "heatmap_near=0.05,heatmap_below=true,rotation_symmetry=4," + OURS_MODEL,
         grad_clip=5.0, iterations=2400, batch_size=8, lr=1e-3, optimizer="adamw", weight_decay=5e-4, warmup=100,
         schedule="constant", decay=600, checkpoint_every=600, eval_every=600, eval_every_episodes=20,
         eval_episodes=100,

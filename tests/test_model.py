@@ -807,6 +807,24 @@ def test_heatmap_near_drops_the_term_only_for_keyframes_far_from_every_point():
     assert torch.allclose(near[[0, 2]], full[[0, 2]])
 
 
+def test_heatmap_below_targets_the_points_under_a_keyframe_in_mid_air():
+    """heatmap_below: a keyframe with no point within `near` gets q = a Gaussian over the xy distance
+    alone, written out here; keyframes near a point keep the 3-D Gaussian (the same term as without)."""
+    g = torch.Generator().manual_seed(3)
+    n, K, H, W = 3, 2, 4, 4
+    logp = torch.log_softmax(torch.randn(n, K * H * W, generator=g), -1)
+    pcd = torch.rand(n, K, 3, H, W, generator=g) * 0.1
+    target = pcd[:, 1, :, 2, 3].clone()
+    target[1] += torch.tensor([0.0, 0.0, 0.5])  # 50 cm above the point (2, 3) of view 1
+    below = M.heatmap_cross_entropy(logp, pcd, target, 0.02, near=0.03, below=True)
+    full = M.heatmap_cross_entropy(logp, pcd, target, 0.02)
+    assert torch.allclose(below[[0, 2]], full[[0, 2]])
+    xy = pcd[1, :, :2].permute(0, 2, 3, 1).reshape(-1, 2)  # (K*H*W, 2) in the layout of logp
+    q = torch.softmax(-((xy - target[1, :2]) ** 2).sum(-1) / (2 * 0.02 ** 2), 0)
+    assert torch.allclose(below[1], -(q * logp[1]).sum())
+    assert int(q.argmax()) == 1 * H * W + 2 * W + 3  # the point under the keyframe gets the most mass
+
+
 def test_symmetric_rotation_targets_are_turns_about_world_z_and_the_loss_takes_the_nearest():
     import sim  # an independent quaternion product (wxyz) and yaw quaternion
     g = torch.Generator().manual_seed(2)

@@ -125,10 +125,10 @@ def test_tower_preset_is_the_quick_recipe_with_fittable_targets_and_ten_demos():
     enc = train.make_text_encoder("onehot", "onehot", {"tower": [0, 1]})
     m = train.model_config_for(cfg, ["tower"], enc, tuple(sim.CAMERAS), 64)
     q = train.model_config_for(quick, ["tower"], enc, tuple(sim.CAMERAS), 64)
-    assert (m.heatmap_near, m.rotation_symmetry, m.rotation_local) == (0.05, 4, True)
-    assert (q.heatmap_near, q.rotation_symmetry, q.rotation_local) == (0.0, 1, False)
+    assert (m.heatmap_near, m.heatmap_below, m.rotation_symmetry) == (0.05, True, 4)
+    assert (q.heatmap_near, q.heatmap_below, q.rotation_symmetry) == (0.0, False, 1)
     # nothing else of the model differs
-    assert dataclasses.replace(m, heatmap_near=0.0, rotation_symmetry=1, rotation_local=False) == q
+    assert dataclasses.replace(m, heatmap_near=0.0, heatmap_below=False, rotation_symmetry=1) == q
 
 
 def test_paper_preset_without_clip_fails_with_a_clear_message_not_a_fallback(tmp_path, monkeypatch):

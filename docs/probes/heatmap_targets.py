@@ -8,6 +8,7 @@ whatever is nearest -- often the robot -- and the (task, step) offset of Eq. (7)
 an xy error that varies from episode to episode. This chose `heatmap_near` of the tower preset.
 
     python docs/probes/heatmap_targets.py --task tower --episodes 20
+    python docs/probes/heatmap_targets.py --task tower --episodes 20 --near 0.05 --below   # heatmap_below
 """
 import sys
 from dataclasses import dataclass
@@ -27,6 +28,8 @@ class Args:
     episodes: int = 20  # expert episodes (demo seeds of the training variations, cycled)
     image_size: int = 64  # camera images, pixels
     sigma: float = 0.02  # the Gaussian's std (m), ModelConfig.heatmap_sigma
+    near: float = 0.0  # with below: keyframes farther than this from every point get the xy target
+    below: bool = False  # ModelConfig.heatmap_below: the Gaussian in xy alone for those keyframes
 
 
 def main(args: Args) -> None:
@@ -39,9 +42,12 @@ def main(args: Args) -> None:
         for t, (obs, action) in enumerate(zip(r.observations, r.actions)):
             P = obs["pcd"].reshape(-1, 3).astype(np.float64)  # (K*H*W, 3)
             d2 = ((P - action[:3]) ** 2).sum(1)
+            nearest = np.sqrt(d2.min())
+            if args.below and nearest > args.near:  # mid-air: the points under the keyframe
+                d2 = ((P[:, :2] - action[:2]) ** 2).sum(1)
             q = np.exp(-(d2 - d2.min()) / (2 * args.sigma ** 2))
             expected = (q / q.sum()) @ P
-            rows.setdefault(t, []).append((np.sqrt(d2.min()), np.linalg.norm(expected[:2] - action[:2]),
+            rows.setdefault(t, []).append((nearest, np.linalg.norm(expected[:2] - action[:2]),
                                            expected[2] - action[2]))
     env.close()
     print("| step | keyframes | nearest point (median) | xy error of sum q P (median, std) | z offset (median) |")

@@ -22,6 +22,15 @@ API (what demos.py, train.py, evaluate.py and robot.py rely on):
     obs, reward, terminated, truncated, info = env.step([x, y, z, qx, qy, qz, qw, gripper_open])
     env.privileged()   # ground-truth state for scripted experts (documented on each task class)
     env.close()
+The Env is a gymnasium.Env (the field's standard env API: gymnasium's wrappers, vector envs and
+other libraries' loops take it as it is). Every task of TASKS is registered as "hiveformer/<task>-v0"
+(GYM_IDS) when sim is imported, with make's arguments:
+    env = gymnasium.make("hiveformer/push_buttons-v0", image_size=64)   # env.unwrapped: sim.make's Env
+    env.observation_space, env.action_space   # gymnasium spaces (Dict, Box) of obs and action
+    env.render()                              # the first camera's RGB view, (H, W, 3) uint8
+env.spec is gymnasium's EnvSpec (None for sim.make's envs); the episode's variation is
+env.variation_spec. reset(seed=...) seeds env.rng, from which the episode is drawn (a seed always
+gives the same episode: demos, experts and evaluation rely on it), and gymnasium's env.np_random.
 Frames and conventions
     * World frame = the UR controller's "base" frame: origin at the robot base on the table top
       (table surface z = 0), x points away from the robot into the workspace, z up. The DH chain is
@@ -47,7 +56,7 @@ Further details of the API
       dividing it by its largest |component|).
     * Argument errors raise ValueError naming the value: cameras (a string is one camera's name; an
       empty or repeated list is refused), image_size, unknown env.reset option keys (the known ones:
-      Env.RESET_OPTIONS), variations.
+      Env.RESET_OPTIONS), variations, render_mode (None or "rgb_array").
     * TASK_SETS: "10tasks" (the paper's, Sec. 5.1), "multivariation" (appendix C), "all"; an unknown
       name raises a KeyError listing them. Every one of the nine categories has at least one task.
     * Task.graspables may name articulated bodies (the drawer, the tap knob): the grasp rule welds
@@ -125,9 +134,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, NoReturn, Sequence, TypeVar
 
+import gymnasium
 import mujoco
 import numpy as np
 import tyro
+from gymnasium import spaces
 
 _C = TypeVar("_C")  # a config dataclass (parse_cli)
 
@@ -162,6 +173,9 @@ JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "
 JOINT_RANGE = ((-math.pi, math.pi), (-math.pi, 0.0), (-2.8, 2.8),
                (-2 * math.pi, 2 * math.pi), (-2 * math.pi, 2 * math.pi), (-2 * math.pi, 2 * math.pi))
 TCP_OFFSET = 0.125  # flange -> TCP along the tool z axis (m)
+# The farthest the TCP (or the wrist camera) gets from the base: the links' lengths plus the tool
+# offset (triangle inequality), about 1.32 m. It bounds the poses in Env.observation_space.
+ARM_REACH = sum(math.hypot(a, d) for a, d in zip(UR5_A, UR5_D)) + TCP_OFFSET
 FINGER_TRAVEL = 0.055  # each finger; opening = 2 * travel in [0, 0.11] m like the RG2
 TIMESTEP = 0.002  # physics step (s)
 TICK_STEPS = 25  # physics steps per control tick: 0.05 s, RLBench's 20 Hz
@@ -332,6 +346,7 @@ def _arm_xml() -> str:
 SHOULDER_POS = np.array([0.2, 0.5, 0.7])  # left shoulder camera (robot's left = +y); the right one mirrors y
 SHOULDER_LOOK = (0.52, 0.0, 0.0)  # the point both shoulder cameras look at
 SHOULDER_FOVY = 42.0  # their vertical field of view (deg)
+assert np.linalg.norm(SHOULDER_POS) < ARM_REACH  # every camera is within ARM_REACH (Cameras.observation_spaces)
 
 
 def _scene_xml(task: "Task", height: int, width: int) -> str:
@@ -452,6 +467,20 @@ class Cameras:
         if twice:
             raise ValueError(f"cameras={names!r} names {twice} more than once; name each camera once")
         return names
+
+    def observation_spaces(self) -> dict[str, spaces.Box]:
+        """The gymnasium spaces of what render() returns (part of Env.observation_space)."""
+        K, H, W = len(self.names), self.height, self.width
+        out = {"rgb": spaces.Box(0, 255, (K, H, W, 3), np.uint8),
+               # focal lengths, principal point, zeros and a one: all >= 0, no upper bound defined
+               "intrinsics": spaces.Box(0.0, np.inf, (K, 3, 3), np.float32),
+               # rotation entries in [-1, 1]; the camera positions are within ARM_REACH of the base
+               "extrinsics": spaces.Box(-ARM_REACH, ARM_REACH, (K, 4, 4), np.float32)}
+        if self.render_depth:
+            out["depth"] = spaces.Box(self._znear, self._zfar, (K, H, W), np.float32)  # near to far plane (m)
+            # world points up to the far plane along rays through the image's corners: no bound defined
+            out["pcd"] = spaces.Box(-np.inf, np.inf, (K, H, W, 3), np.float32)
+        return out
 
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """Every camera's view of the state in `data`: rgb (K,H,W,3) uint8, intrinsics (K,3,3) and
@@ -619,10 +648,12 @@ class ArmKinematics:
 # ----------------------------------------------------------------------------------------------
 # Environment: the episode loop
 # ----------------------------------------------------------------------------------------------
-class Env:
-    """One task scene (its own MjModel, MjData and GL context) and its episode loop, gym-like:
+class Env(gymnasium.Env):
+    """One task scene (its own MjModel, MjData and GL context) and its episode loop, a gymnasium.Env:
     reset(seed, options) -> (obs, info); step(action) -> (obs, reward, terminated, truncated, info);
+    render() -> the first camera's RGB view; observation_space / action_space describe obs and action;
     privileged() -> ground truth for scripted experts. See the module docstring for the contract.
+    Build one with make(task, ...) or gymnasium.make("hiveformer/<task>-v0", ...) (the same Env).
 
     It stands for RLBench's Environment / TaskEnvironment (rlbench/environment.py,
     rlbench/task_environment.py: reset() -> descriptions, obs; step(action) -> obs, reward,
@@ -633,14 +664,21 @@ class Env:
 
     Public parts: model, data (MuJoCo), task (Task), cameras (Cameras: names, intrinsics, ...), arm
     (ArmKinematics: fk, solve_ik, path_clear, home_q, tcp_pose), rng (the episode rng, reseeded by
-    reset(seed=...)), task_state, spec, variation_id, held."""
+    reset(seed=...)), task_state, variation_spec (the episode's variation, e.g. {"buttons": [...]}),
+    variation_id, held. From gymnasium.Env: spec (gymnasium's EnvSpec, set by gymnasium.make, else
+    None), np_random (seeded by reset(seed=...) like rng, but the env draws from rng only), unwrapped."""
 
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 1}  # a frame per macro-step, about evaluate.py's GIFs
     RESET_OPTIONS = ("variation",)  # the keys env.reset(options=...) understands
 
     def __init__(self, task: "Task", image_size: int | Sequence[int] = 128,
-                 cameras: str | Sequence[str] = CAMERAS, render_depth: bool = True, record_dense: bool = False):
+                 cameras: str | Sequence[str] = CAMERAS, render_depth: bool = True, record_dense: bool = False,
+                 render_mode: str | None = None):
         names = Cameras.parse_names(cameras)  # argument errors before any GL context
         height, width = image_hw(image_size)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode={render_mode!r}: expected None or one of {self.metadata['render_modes']}")
+        self.render_mode = render_mode  # render() returns the rgb_array either way
         self.task, self.record_dense = task, record_dense
         self.model = mujoco.MjModel.from_xml_string(_scene_xml(task, height, width))
         self.data = mujoco.MjData(self.model)
@@ -651,13 +689,34 @@ class Env:
         self.weld_ids = {b: m.equality(f"grasp_{b}").id for b in task.graspables}
         self.arm = ArmKinematics(m, self.data)
         self.cameras = Cameras(m, names, height, width, render_depth)
+        self.observation_space = self._observation_space()
+        self.action_space = self._action_space()
         self.rng = np.random.default_rng()
         self.task_state: dict[str, Any] = {}
-        self.spec: dict = {}
+        self.variation_spec: dict = {}
         self.variation_id: int | None = None
         self._steps, self._done, self._gripper_cmd = 0, True, 1.0
         self._held: str | None = None
         self._dense: dict[str, list] | None = None
+
+    def _observation_space(self) -> spaces.Dict:
+        """The space of _observe()'s dict: the cameras' arrays and the robot's state."""
+        pose = np.array([ARM_REACH] * 3 + [1.0] * 4, np.float32)  # xyz within the arm's reach, unit quaternion xyzw
+        return spaces.Dict({
+            **self.cameras.observation_spaces(),
+            "gripper_pose": spaces.Box(-pose, pose, dtype=np.float32),
+            "gripper_open": spaces.Box(0.0, 1.0, (), np.float32),  # the commanded state: 1 open, 0 closed
+            # MuJoCo's joint limits (JOINT_RANGE) are soft, a joint can pass them by a little: no bound
+            "joint_positions": spaces.Box(-np.inf, np.inf, (6,), np.float32)})
+
+    @staticmethod
+    def _action_space() -> spaces.Box:
+        """[x, y, z, qx, qy, qz, qw, gripper_open]: the TCP position inside WORKSPACE (outside it the step
+        fails "unreachable"), the quaternion's entries in [-1, 1] (step normalises any non-zero one),
+        gripper_open in [0, 1] (> 0.5 opens). step() accepts any 8 real numbers (see _parse_action)."""
+        low = np.array([*WORKSPACE[0], -1, -1, -1, -1, 0], np.float32)
+        high = np.array([*WORKSPACE[1], 1, 1, 1, 1, 1], np.float32)
+        return spaces.Box(low, high, dtype=np.float32)
 
     @staticmethod
     def _parse_action(action: Any) -> tuple[np.ndarray | None, str]:
@@ -710,8 +769,10 @@ class Env:
         return self._held
     # --- episode API -----------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
-        """New episode. options: {"variation": id or spec dict} (RESET_OPTIONS); an unknown key or a
-        bad variation raises ValueError before anything changes (the env keeps its episode)."""
+        """New episode. seed: reseeds rng, from which the episode is drawn, and gymnasium's np_random
+        (which the env does not draw from); None goes on with the current rng. options: {"variation":
+        id or spec dict} (RESET_OPTIONS); an unknown key or a bad variation raises ValueError before
+        anything changes (the env keeps its episode)."""
         if options is None:
             options = {}
         if not isinstance(options, dict):
@@ -723,8 +784,9 @@ class Env:
             raise ValueError(f"unknown reset option {', '.join(hints)}; known options: {list(self.RESET_OPTIONS)}")
         variation_id, spec = self.task.resolve_variation(options.get("variation", 0))
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
-        self.variation_id, self.spec = variation_id, spec
+            self.rng = np.random.default_rng(seed)  # the episode's rng: a seed gives the same episode as ever
+        super().reset(seed=None if seed is None else int(seed))  # gymnasium's np_random; it takes Python ints only
+        self.variation_id, self.variation_spec = variation_id, spec
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.eq_active[:] = 0
@@ -732,7 +794,7 @@ class Env:
         d.qpos[:6] = d.ctrl[:6] = self.arm.home_q
         d.qpos[6:8] = d.ctrl[6:8] = FINGER_TRAVEL
         self.task_state = {}
-        self.task.reset(self, self.rng, self.spec)
+        self.task.reset(self, self.rng, self.variation_spec)
         mujoco.mj_forward(m, d)
         for _ in range(50):  # let objects settle on the table
             mujoco.mj_step(m, d)
@@ -765,14 +827,19 @@ class Env:
                    joint_positions=self.data.qpos[:6].copy(), held=self._held)
         return out
 
+    def render(self) -> np.ndarray:
+        """The first camera's RGB view of the current state, (H, W, 3) uint8: gymnasium's "rgb_array"."""
+        return self.cameras.render(self.data)["rgb"][0]
+
     def close(self) -> None:
         """Free the cameras' GL context (idempotent); the env cannot observe afterwards."""
         if getattr(self, "cameras", None) is not None:
             self.cameras.close()
 
     def _info(self, success: bool, failure: str | None) -> dict:
-        info = {"instructions": self.task.instructions(self.spec), "success": bool(success), "failure": failure,
-                "variation": {"id": self.variation_id, "spec": {k: list(v) for k, v in self.spec.items()}},
+        spec = self.variation_spec
+        info = {"instructions": self.task.instructions(spec), "success": bool(success), "failure": failure,
+                "variation": {"id": self.variation_id, "spec": {k: list(v) for k, v in spec.items()}},
                 "step": self._steps}
         if self.record_dense and self._dense is not None:
             info["dense"] = {k: np.asarray(v, np.float32) for k, v in self._dense.items()}
@@ -1939,11 +2006,24 @@ def get_task(task: str | Task) -> Task:
 
 
 def make(task: "str | Task", image_size: int | Sequence[int] = 128, cameras: str | Sequence[str] = CAMERAS,
-         render_depth: bool = True, record_dense: bool = False) -> Env:
-    """An Env of a registered task (a name of TASKS or a Task instance); a bad task, image size or
-    camera list raises ValueError naming it before any GL context is created."""
+         render_depth: bool = True, record_dense: bool = False, render_mode: str | None = None) -> Env:
+    """An Env of a registered task (a name of TASKS or a Task instance); a bad task, image size,
+    camera list or render mode raises ValueError naming it before any GL context is created."""
     return Env(get_task(task), image_size=image_size, cameras=cameras, render_depth=render_depth,
-               record_dense=record_dense)
+               record_dense=record_dense, render_mode=render_mode)
+
+
+def gym_make(task: str, **kwargs: Any) -> Env:
+    """gymnasium's entry point for the ids of GYM_IDS: the Env that make(task, **kwargs) builds."""
+    return make(task, **kwargs)
+
+
+# Every task as a gymnasium id: gymnasium.make("hiveformer/push_buttons-v0", image_size=64). No
+# max_episode_steps: the env truncates its episodes itself (Task.max_steps).
+GYM_IDS: dict[str, str] = {name: f"hiveformer/{name}-v0" for name in TASKS}
+for _name, _id in GYM_IDS.items():
+    if _id not in gymnasium.registry:  # sim imported a second time (as __main__ and as sim): registered already
+        gymnasium.register(id=_id, entry_point="sim:gym_make", kwargs={"task": _name})
 
 
 def variation_ids(task: str, split: str = "all") -> list[int]:

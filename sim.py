@@ -1062,6 +1062,11 @@ class Task(abc.ABC):
     def on_tick(self, env: Env) -> None:
         pass
 
+    def paraphrase(self, colours: list[str], rng: np.random.Generator) -> str:
+        """One instruction of the variation's meaning from the paraphrase grammar (`paraphrases`);
+        tasks without a grammar refuse."""
+        raise ValueError(f"task {self.name!r} has no paraphrase grammar; tasks with one: {list(PARAPHRASED_TASKS)}")
+
     def failure(self, env: Env) -> str | None:
         return env.task_state.get("failure")
 
@@ -1205,6 +1210,9 @@ class PushButtons(_ButtonsBase, ColourSequenceTask):
     def privileged(self, env):
         return {**super().privileged(env), "targets": list(env.task_state["targets"])}
 
+    def paraphrase(self, colours, rng):
+        return sequence_paraphrase(colours, rng, ("press", "push", "push down", "hit", "tap"), "button", "buttons")
+
     def templates(self, colours):
         first, rest = colours[0], colours[1:]
         return ["push the %s button" % first + "".join(", then push the %s button" % c for c in rest),
@@ -1324,6 +1332,9 @@ class Tower(ColourSequenceTask):
                   for i, c in enumerate(st["colours"])]
         return {"blocks": blocks, "order": list(st["order"]),
                 "target": {"pos": env.model.body("tower_target").pos.copy(), "size": self.target_size}}
+
+    def paraphrase(self, colours, rng):
+        return tower_paraphrase(colours, rng)
 
     def templates(self, colours):
         n = len(colours)
@@ -2032,6 +2043,121 @@ def variation_ids(task: str, split: str = "all") -> list[int]:
 
 def variation_spec(task: str, vid: int) -> dict:
     return get_task(task).resolve_variation(vid)[1]
+
+
+# --- instruction paraphrases (training-time augmentation) ---------------------------------------
+# A small grammar of English for "do these coloured things in this order", written from general
+# usage (orders, list forms, verbs, connectives, politeness), not from any evaluation file. Colours
+# keep their palette names (gray may be spelt grey); the corrupted split's synonyms never appear.
+POLITE = ("", "", "", "please ", "could you ", "can you ", "now ", "go ahead and ", "i want you to ",
+          "i would like you to ")
+ENDINGS = ("", "", "", ".", " please", " please.", "!")
+
+
+def _spell(colour: str, rng: np.random.Generator) -> str:
+    return "grey" if colour == "gray" and rng.random() < 0.5 else colour
+
+
+def _pick(rng: np.random.Generator, options: Sequence[str]) -> str:
+    return options[int(rng.integers(len(options)))]
+
+
+def _and_list(items: list[str], rng: np.random.Generator) -> str:
+    """'a', 'a and b', 'a, b and c' (or 'a, b, and c', or 'a, b, c')."""
+    if len(items) == 1:
+        return items[0]
+    last = _pick(rng, (" and ", ", and ", ", ")) if len(items) > 2 else " and "
+    return ", ".join(items[:-1]) + last + items[-1]
+
+
+def sequence_paraphrase(colours: list[str], rng: np.random.Generator, verbs: Sequence[str],
+                        noun: str, nouns: str) -> str:
+    """One instruction to act on the things of these colours in this order ("press the red button,
+    then the blue one"), drawn from the grammar above. verbs: imperative verbs taking "the X <noun>";
+    noun / nouns: the thing, singular / plural."""
+    c = [_spell(x, rng) for x in colours]
+    v = _pick(rng, verbs)
+    if len(c) == 1:
+        v_it = " it ".join(v.split(" ", 1)) if " " in v else v + " it"  # "push it down", "press it"
+        body = _pick(rng, ("{v} the {a} {n}", "{v} the {n} that is {a}", "{v} the {a} one",
+                           "find the {a} {n} and {vi}", "{v} the {a} {n} only")).format(v=v, vi=v_it, a=c[0], n=noun)
+    else:
+        form = int(rng.integers(7))
+        if form == 0:  # a chain of connectives
+            conns = [_pick(rng, (", then ", " and then ", ", after that ", ", next ", " then ", ", and next "))
+                     for _ in c[1:]]
+            body = f"{v} the {c[0]} {noun}" + "".join(
+                f"{k}{_pick(rng, (v + ' the ', 'the '))}{x} {_pick(rng, (noun, 'one'))}" for k, x in zip(conns, c[1:]))
+        elif form == 1:  # ordinals
+            steps = [f"first {v} the {c[0]} {noun}"] + [f"then the {x} one" for x in c[1:-1]]
+            steps.append(f"{_pick(rng, ('finally', 'lastly', 'last'))} the {c[-1]} one")
+            body = ", ".join(steps[:-1]) + _pick(rng, (", and ", ", ", " and ")) + steps[-1]
+        elif form == 2:  # a list and an order phrase at the end
+            order = _pick(rng, ("in that order", "in this order", "in the order given", "one after the other",
+                                "in exactly this order", "in sequence", "from first to last"))
+            body = f"{v} the {_and_list(c, rng)} {nouns} {order}"
+        elif form == 3:  # a colon list
+            body = f"{v} {_pick(rng, ('these', 'the'))} {nouns} in {_pick(rng, ('order', 'this order'))}: " + \
+                   _pick(rng, (", ", " then ", ", then ")).join(c)
+        elif form == 4:  # start with ... end with
+            middle = "".join(f", then the {x} one" for x in c[1:-1])
+            body = f"start with the {c[0]} {noun}{middle}, and {_pick(rng, ('end', 'finish'))} with the {c[-1]} one"
+        elif form == 5:  # "the X, the Y, the Z": a sequence of objects after one verb
+            body = f"{v} " + _pick(rng, (", then ", " then ", ", ")).join(f"the {x} {noun}" for x in c)
+        else:  # X before Y (two), or "X first, Y second, Z third"
+            if len(c) == 2:
+                body = _pick(rng, (f"{v} the {c[0]} {noun} before the {c[1]} one",
+                                   f"{v} the {c[1]} {noun} after the {c[0]} one"))
+            else:
+                body = f"{v} the {c[0]} {noun} first, the {c[1]} one second and the {c[2]} one third"
+    text = _pick(rng, POLITE) + body + _pick(rng, ENDINGS)
+    return text[0].upper() + text[1:] if rng.random() < 0.5 else text
+
+
+def tower_paraphrase(colours: list[str], rng: np.random.Generator) -> str:
+    """Tower: the generic sequence forms with "stack", or a form that says where each cube goes."""
+    n = _pick(rng, ("cube", "block"))
+    if rng.random() < 0.4:
+        return sequence_paraphrase(colours, rng, ("stack",), n, n + "s")
+    c = [_spell(x, rng) for x in colours]
+    put = _pick(rng, ("put", "place", "set"))
+    if len(c) == 1:
+        body = _pick(rng, ("{p} the {a} {n} on the target", "move the {a} {n} onto the target",
+                           "{p} the {a} {n} on the target square")).format(p=put, a=c[0], n=n)
+    else:
+        form = int(rng.integers(3))
+        if form == 0:
+            steps = [f"{_pick(rng, (', then ', ' and then ', ', next '))}{_pick(rng, ('put', 'place', 'stack'))} "
+                     f"the {x} one {_pick(rng, ('on top of it', 'on top', 'on it'))}" for x in c[1:]]
+            body = f"{put} the {c[0]} {n} on the target" + "".join(steps)
+        elif form == 1:
+            middle = f", the {c[1]} one in the middle" if len(c) == 3 else ""
+            body = f"build a tower with the {c[0]} {n} at the bottom{middle} and the {c[-1]} one on top"
+        else:
+            way_up = _pick(rng, ("bottom to top", "from the bottom up"))
+            body = f"stack the {_and_list(c, rng)} {n}s on the target, {way_up}"
+    text = _pick(rng, POLITE) + body + _pick(rng, ENDINGS)
+    return text[0].upper() + text[1:] if rng.random() < 0.5 else text
+
+
+PARAPHRASED_TASKS = ("push_buttons", "tower")  # the tasks with a paraphrase grammar
+
+
+def paraphrases(task: str, spec: dict | int, n: int, seed: int = 0) -> list[str]:
+    """n distinct instructions of the variation's meaning from its task's grammar, none of them a
+    template (train.py --instruction-paraphrases). A pure function of (task, variation, n, seed)."""
+    t = get_task(task)
+    _, spec = t.resolve_variation(spec)
+    colours = list(next(iter(spec.values()), []))
+    rng = np.random.default_rng([seed, *(COLOURS.index(c) for c in colours), len(t.name)])
+    templates, out = set(t.templates(colours)), []
+    for _ in range(50 * n):
+        if len(out) == n:
+            break
+        text = t.paraphrase(colours, rng)
+        if text not in templates and text not in out:
+            out.append(text)
+    return out
 
 
 def instructions(task: str, spec: dict | int, kind: str = "synthetic") -> list[str]:

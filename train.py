@@ -68,6 +68,9 @@ Deviations from the paper:
 - Threads: OMP_WAIT_POLICY defaults to PASSIVE (idle OpenMP threads sleep instead of spinning),
   so another busy process on the machine costs this one little extra CPU time; and freed memory
   stays in the process (model.keep_freed_memory), so a step does not fault its activations back in.
+- --instruction-paraphrases N (off in every preset; #29): each training variation's N
+  instructions from sim.py's paraphrase grammar (orders, list forms, verbs, connectives,
+  politeness) join its three templates; the paper trains on the templates only.
 - Colour jitter is brightness/contrast/saturation only (no hue: hue jitter would change which
   colour a button is, which the instruction refers to).
 """
@@ -183,6 +186,9 @@ class TrainConfig:
     bf16: bool = False
     # --- augmentation (one set of parameters per episode) ---
     augment: bool = True  # jitter RGB, random scale-and-crop of RGB, point cloud and gripper map
+    # per training variation, this many instructions from sim.py's paraphrase grammar join its three
+    # templates, drawn once and encoded once (0 = off, the paper; the corrupted split's words never appear)
+    instruction_paraphrases: int = 0
     scale_min: float = 0.75  # smallest random scale (the authors': 0.75)
     scale_max: float = 1.25  # largest random scale (the authors': 1.25)
     jitter: float = 0.1  # brightness / contrast / saturation factors drawn in [1 - j, 1 + j]
@@ -302,6 +308,13 @@ def validate_config(cfg: TrainConfig) -> None:
         value = getattr(cfg, name)
         need(value >= 0, name.replace("_", "-"), value, "must be 0 or more")
     need(0 <= cfg.eval_seed < 1000, "eval-seed", cfg.eval_seed, "must be in 0..999 (evaluate.py's --seed)")
+    need(cfg.instruction_paraphrases >= 0, "instruction-paraphrases", cfg.instruction_paraphrases, "must be 0 or more")
+    if cfg.instruction_paraphrases:
+        encoder = hive.ModelConfig.preset(cfg.model).text_encoder
+        need("onehot" not in (cfg.text_encoder, encoder), "instruction-paraphrases", cfg.instruction_paraphrases,
+             "a one-hot encoder maps every unseen text to zeros: use 0 with --text-encoder onehot")
+        need(not cfg.data, "instruction-paraphrases", cfg.instruction_paraphrases,
+             "paraphrases come from sim.py's tasks: use 0 with --data")
     if cfg.eval_every:
         need(cfg.eval_every_episodes >= 1, "eval-every-episodes", cfg.eval_every_episodes,
              "must be at least 1 when --eval-every is on (or give --eval-every 0)")
@@ -488,13 +501,15 @@ class TrainEpisodes(torch.utils.data.Dataset):
     KEYS = ("rgb", "pcd", "gripper_pose", "intrinsics", "extrinsics", "action", "step_mask")
 
     def __init__(self, root: Path, variations: dict[str, list[int]], task_ids: dict[str, int], seed: int,
-                 episodes_per_variation: int | None, max_steps: int, cache_gb: float):
+                 episodes_per_variation: int | None, max_steps: int, cache_gb: float,
+                 paraphrases: dict[tuple[str, int], list[str]] | None = None):
         self.episodes = demos.EpisodeDataset(root, list(variations), variations=variations, max_steps=max_steps,
                                              episodes_per_variation=episodes_per_variation,
                                              cache_bytes=int(cache_gb * 2**30))
         if len(self.episodes) == 0:
             raise ValueError(f"no episodes under {root} for variations {variations}")
         self.task_ids, self.seed = task_ids, seed
+        self.paraphrases = paraphrases or {}  # (task, variation) -> extra instructions (--instruction-paraphrases)
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -504,7 +519,7 @@ class TrainEpisodes(torch.utils.data.Dataset):
         ep = self.episodes[idx]
         item = {k: ep[k] for k in self.KEYS}
         item["task_id"] = torch.tensor(self.task_ids[ep["task"]])
-        choices = ep["instructions"]
+        choices = ep["instructions"] + self.paraphrases.get((ep["task"], ep["variation"]), [])
         item["instruction"] = choices[int(sample_rng(self.seed, it, slot, 0).integers(len(choices)))]
         item["iteration"], item["slot"] = torch.tensor(it), torch.tensor(slot)
         return item
@@ -881,8 +896,10 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
     max_steps = max(sim.TASKS[t].max_steps if t in sim.TASKS else 0 for t in model_tasks)
     if base:
         max_steps = int(base[0]["model"]["max_steps"])
+    paraphrases = {(t, v): sim.paraphrases(t, v, cfg.instruction_paraphrases, seed=cfg.seed)
+                   for t in tasks for v in variations[t]} if cfg.instruction_paraphrases else None
     data = TrainEpisodes(root, variations, {t: model_tasks.index(t) for t in tasks}, cfg.seed,
-                         None if cfg.data else cfg.demos_per_variation, max_steps, cfg.cache_gb)
+                         None if cfg.data else cfg.demos_per_variation, max_steps, cfg.cache_gb, paraphrases)
 
     # --- what the data looks like: cameras and image size, identical for every task ---
     looks = {(tuple(m["cameras"]), tuple(m["image_size"])) for m in data.episodes.meta.values()}
@@ -905,6 +922,7 @@ def train(cfg: TrainConfig, command: str = "") -> Path:
                   "text_encoder": encoder.state(), "tasks": tasks}
     bank = InstructionBank(encoder, device)
     bank.add([s for t in tasks for v in variations[t] for s in data.episodes.instructions(t, v)])
+    bank.add([s for texts in (paraphrases or {}).values() for s in texts])
     config.update(
         trained_tasks=tasks, variations=variations, image_size=int(H), cameras=list(cameras),
         preset=cfg.preset, code_version=demos.code_version(()), data=str(root), demo_seed_range=list(demos.DEMO_SEEDS),

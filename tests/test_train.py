@@ -53,6 +53,21 @@ def test_bf16_training_runs_and_logs_finite_losses(tmp_path, data_root):
     assert all(v.dtype == torch.float32 for v in weights(run).values())  # the weights stay float32
 
 
+def test_instruction_paraphrases_join_the_templates_that_training_draws_from(tmp_path, data_root, monkeypatch):
+    """--instruction-paraphrases N: each training variation's N paraphrases (sim.paraphrases) join its
+    templates; the instructions drawn for the batches include them; a one-hot encoder is refused."""
+    drawn = []
+    real = train.InstructionBank.batch
+    monkeypatch.setattr(train.InstructionBank, "batch", lambda self, texts: drawn.extend(texts) or real(self, texts))
+    tiny_run(tmp_path / "run", data_root, "--instruction-paraphrases", "5", "--iterations", "6", "--batch-size", "4")
+    allowed = {text for v in (0, 1)
+               for text in sim.instructions("push_buttons", v) + sim.paraphrases("push_buttons", v, 5)}
+    assert drawn and set(drawn) <= allowed
+    assert set(drawn) - {t for v in (0, 1) for t in sim.instructions("push_buttons", v)}  # some paraphrase drawn
+    with pytest.raises(SystemExit):
+        tiny_run(tmp_path / "run2", data_root, "--instruction-paraphrases", "5", "--text-encoder", "onehot")
+
+
 def test_learning_curve_is_on_validation_episodes_only(tmp_path, data_root, monkeypatch):
     run = tiny_run(tmp_path / "run", data_root, "--eval-every", "2", "--eval-every-episodes", "1")
     points = [r for r in map(json.loads, (run / "metrics.jsonl").read_text().splitlines()) if "eval" in r]

@@ -548,8 +548,8 @@ def test_a_typed_instruction_runs_one_episode_and_writes_its_gif(tmp_path, capsy
     rec = evaluate.main(["--checkpoint", str(ckpt), "--instruction", "push the maroon button, then push the lime one",
                          "--out", str(tmp_path / "r.json")])
     assert json.loads(rec["variation"]) == {"buttons": ["maroon", "lime"]} and isinstance(rec["success"], bool)
-    gif = Image.open(rec["video"])
-    assert Path(rec["video"]).parent == tmp_path / "videos" and gif.n_frames == rec["steps"] + 1
+    with Image.open(rec["video"]) as gif:
+        assert Path(rec["video"]).parent == tmp_path / "videos" and gif.n_frames == rec["steps"] + 1
     assert evaluate.parse_variation("push_buttons", "", "Press RED, then azure!") == {"buttons": ["red", "azure"]}
     assert evaluate.parse_variation("tower", "7", "anything") == 7
     with pytest.raises(SystemExit):  # no colour named and no --variation: one line, exit 2

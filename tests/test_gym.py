@@ -29,7 +29,8 @@ HORIZONTAL_ACTION = [0.6, 0.2, 0.3, 0.0, 0.7071, 0.0, 0.7071, 1.0]  # needs IK r
 
 def not_advice(caught) -> list[str]:
     """The messages of the caught warnings that are not in ADVICE."""
-    return [str(w.message) for w in caught if not any(a in str(w.message) for a in ADVICE)]
+    return [str(w.message) for w in caught if not any(a in str(w.message) for a in ADVICE)
+            and not issubclass(w.category, ResourceWarning)]  # another test's unclosed file, collected here
 
 
 def assert_same_obs(a: dict, b: dict) -> None:

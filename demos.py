@@ -110,10 +110,14 @@ from tqdm import tqdm
 
 import sim
 
-try:  # POSIX advisory locks keep two concurrent generate() calls off the same dataset
+try:  # advisory locks keep two concurrent generate() calls off the same dataset: POSIX flock ...
     import fcntl
-except ImportError:  # Windows: no lock (a single generator per dataset is then the user's job)
+except ImportError:
     fcntl = None
+try:  # ... or, on Windows, a byte-range lock on the lock file's first byte
+    import msvcrt
+except ImportError:
+    msvcrt = None
 
 REPO = Path(__file__).resolve().parent
 EPISODE_FORMAT = 1  # bump when the episode file layout changes
@@ -966,8 +970,9 @@ def _episode_entry(path: Path, task: str, variation: int, n: int, settings: dict
 
 
 class _Lock:
-    """Exclusive advisory lock on <dataset>/.lock while generating or rebuilding (no-op without
-    fcntl). wait=False raises BlockingIOError when another process holds it."""
+    """Exclusive advisory lock on <dataset>/.lock while generating or rebuilding: fcntl.flock on
+    POSIX, msvcrt.locking of the file's first byte on Windows. wait=False raises BlockingIOError
+    when another process holds it."""
 
     def __init__(self, path: Path, wait: bool = True):
         self.path, self.wait = path, wait
@@ -975,17 +980,34 @@ class _Lock:
     def __enter__(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.f = open(self.path, "a")
-        if fcntl is not None:
-            try:
+        try:
+            if fcntl is not None:
                 fcntl.flock(self.f, fcntl.LOCK_EX | (0 if self.wait else fcntl.LOCK_NB))
-            except BaseException:
-                self.f.close()
-                raise
+            elif msvcrt is not None:
+                self._lock_windows()
+        except BaseException:
+            self.f.close()
+            raise
         return self
+
+    def _lock_windows(self) -> None:
+        """msvcrt.locking(LK_NBLCK) fails at once when the byte is locked: retry while waiting."""
+        while True:
+            self.f.seek(0)
+            try:
+                msvcrt.locking(self.f.fileno(), msvcrt.LK_NBLCK, 1)
+                return
+            except OSError:
+                if not self.wait:
+                    raise BlockingIOError(f"{self.path} is locked by another process") from None
+                time.sleep(0.2)
 
     def __exit__(self, *exc):
         if fcntl is not None:
             fcntl.flock(self.f, fcntl.LOCK_UN)
+        elif msvcrt is not None:
+            self.f.seek(0)
+            msvcrt.locking(self.f.fileno(), msvcrt.LK_UNLCK, 1)
         self.f.close()
 
 

@@ -707,7 +707,19 @@ def save_checkpoint(folder: Path, net: torch.nn.Module, optimizer: torch.optim.O
 TEMP_NAME = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.tmp$")  # sim.atomic_write's temporary names
 
 
-def _process_alive(pid: int) -> bool:
+def _process_alive(pid: int, windows: bool = os.name == "nt") -> bool:
+    """Whether process `pid` is running. POSIX: signal 0 (no signal is sent). Windows, where
+    os.kill(pid, 0) would send CTRL_C_EVENT: OpenProcess + GetExitCodeProcess (259 = STILL_ACTIVE)."""
+    if windows:
+        import ctypes
+        kernel32 = ctypes.WinDLL("kernel32", use_last_error=True)
+        handle = kernel32.OpenProcess(0x1000, False, pid)  # PROCESS_QUERY_LIMITED_INFORMATION
+        if not handle:
+            return ctypes.get_last_error() == 5  # ERROR_ACCESS_DENIED: it exists, it is someone else's
+        code = ctypes.c_ulong()
+        ok = kernel32.GetExitCodeProcess(handle, ctypes.byref(code))
+        kernel32.CloseHandle(handle)
+        return bool(ok) and code.value == 259
     try:
         os.kill(pid, 0)
     except ProcessLookupError:

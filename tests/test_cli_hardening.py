@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+import demos
 import evaluate
 import train
 from test_train import TINY
@@ -236,3 +237,51 @@ def test_init_from_a_foreign_config_fails_before_any_demo_is_generated(tmp_path,
     argv = [*TINY, "--data-root", str(tmp_path / "data"), "--out", str(tmp_path / "run"), "--init-from", str(foreign)]
     line = one_error_line(capsys, lambda: train.main(argv), "train.py")
     assert "config.json lacks ['tasks']" in line and not (tmp_path / "data").exists()
+
+
+def test_process_alive_on_windows_asks_the_kernel_and_never_sends_a_signal(monkeypatch):
+    """os.kill(pid, 0) sends CTRL_C_EVENT on Windows: the Windows branch must use OpenProcess and
+    GetExitCodeProcess instead (a fake kernel32 here: process 7 running, 8 exited, 9 unknown)."""
+    import ctypes
+
+    class Kernel32:
+        def OpenProcess(self, access, inherit, pid):
+            return {7: 70, 8: 80}.get(pid, 0)
+
+        def GetExitCodeProcess(self, handle, code):
+            code._obj.value = 259 if handle == 70 else 0  # STILL_ACTIVE, or an exit code
+            return 1
+
+        def CloseHandle(self, handle):
+            return 1
+    monkeypatch.setattr(ctypes, "WinDLL", lambda name, use_last_error=False: Kernel32(), raising=False)
+    monkeypatch.setattr(ctypes, "get_last_error", lambda: 87, raising=False)  # ERROR_INVALID_PARAMETER
+    monkeypatch.setattr(os, "kill", lambda *a: pytest.fail("os.kill called on Windows"))
+    assert train._process_alive(7, windows=True)
+    assert not train._process_alive(8, windows=True) and not train._process_alive(9, windows=True)
+
+
+def test_dataset_lock_on_windows_locks_the_first_byte_and_refuses_a_second_holder(tmp_path, monkeypatch):
+    """Without fcntl, demos._Lock uses msvcrt.locking on the lock file's first byte (a fake msvcrt
+    that remembers who holds it): a second holder with wait=False gets BlockingIOError."""
+    import types
+    held = {}
+
+    def locking(fd, mode, n):
+        assert n == 1 and os.lseek(fd, 0, os.SEEK_CUR) == 0  # byte 0
+        if mode == fake.LK_UNLCK:
+            held.pop("byte0")
+        elif "byte0" in held:
+            raise OSError("locked")
+        else:
+            held["byte0"] = fd
+    fake = types.SimpleNamespace(LK_NBLCK=2, LK_UNLCK=0, locking=locking)
+    monkeypatch.setattr(demos, "fcntl", None)
+    monkeypatch.setattr(demos, "msvcrt", fake)
+    path = tmp_path / ".lock"
+    with demos._Lock(path):
+        assert "byte0" in held
+        with pytest.raises(BlockingIOError, match="locked by another process"):
+            with demos._Lock(path, wait=False):
+                pass
+    assert not held  # released on exit

@@ -1,4 +1,4 @@
-"""The trained policy committed in checkpoints/push_buttons still works with today's code.
+"""The trained policies committed in checkpoints/ (push_buttons, tower) still work with today's code.
 
 It was made by the main command (its COMMAND file); a change to sim.py, model.py, demos.py or
 evaluate.py that silently breaks trained policies (a camera moved, a preprocessing step changed,
@@ -43,3 +43,24 @@ def test_committed_checkpoint_replays_its_recorded_episodes_one_by_one():
         res = evaluate.evaluate_policy(policy, policy.config, split, n, seeds=results["seeds"], progress=False)
         keys = ("seed", "variation", "success", "failure", "steps")
         assert [{k: e[k] for k in keys} for e in res["episodes"]] == [{k: e[k] for k in keys} for e in recorded]
+
+
+# --- checkpoints/tower: the tower preset's policy (#25) ----------------------------------------
+TOWER = CHECKPOINT.parent / "tower"
+
+
+def test_committed_tower_checkpoint_is_small_and_succeeds_on_at_least_4_of_10_seen_episodes():
+    """The tower preset's committed policy: small, made from a clean tree by its COMMAND, and still
+    stacking: at least 4 of the first 10 seen test episodes succeed (its results.json: the rate of
+    100), and those 10 end exactly as recorded (success, failure, macro-steps)."""
+    (weights,) = TOWER.glob("weights_*.safetensors")
+    assert weights.stat().st_size <= 5 * 2**20
+    assert (TOWER / "COMMAND").read_text().startswith("python train.py --preset tower")
+    results = json.loads((TOWER / "results.json").read_text())
+    assert "+dirty" not in results["code_version"]
+    policy = evaluate.load_policy(TOWER, "cpu")
+    res = evaluate.evaluate_policy(policy, policy.config, "seen", 10, seeds=results["seeds"], progress=False)
+    assert res["overall"]["successes"] >= 4, res["overall"]
+    keys = ("seed", "variation", "success", "failure", "steps")
+    recorded = results["splits"]["seen"]["episodes"][:10]
+    assert [{k: e[k] for k in keys} for e in res["episodes"]] == [{k: e[k] for k in keys} for e in recorded]

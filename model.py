@@ -89,13 +89,6 @@ the first three on, README "Measured figures" has the runs that chose them):
     travel steps (above the next cube) are where the instruction's colour chooses the cube; without
     a per-pixel target there, a tower model's step-0 position was 13 cm off (median, teacher forced,
     docs/probes/teacher_forced_errors.py) while its grasp steps were within 4 mm.
-  * rotation_local (off in every preset): appendix A's rotation CNN sees H_t on the H/16 grid only (4 x 4 cells
-    at 64 px), too coarse for a cube's yaw: a tower model's rotation loss stayed at that of a constant
-    prediction (docs/results.md). With this flag the MLP's hidden layer also gets W_r sum B z, the
-    decoder's last (H/2) features z pooled by the position heatmap B (detached, so the rotation loss
-    does not move the heatmap): what the image shows where the gripper is going. Not in the tower
-    preset: sim.py's grasp holds a cube whatever the yaw (the expert with its rotation fixed to
-    yaw 0 succeeds as often, docs/probes/expert_fixed_rotation.py), so the yaw is not what tower lacks.
   * unet_depth: tokens per 2^depth pixels (4 = the paper's 16-pixel patches).
   * step_embed=False (preset no_history_no_step): no E_S^t in Eq. (3). Without history the step
     index is the one input that still says how far the episode is; this row measures what it carries.
@@ -239,10 +232,6 @@ class ModelConfig:
     # 360/n deg (4: a cube held by a down-pointing parallel gripper); the loss takes the nearest one
     # (1 = the demonstrated quaternion only, as the paper; not in the paper otherwise)
     rotation_symmetry: int = 1
-    # the rotation / gripper MLP also reads the decoder's last features (H/2) pooled by the position heatmap
-    # B (detached): what the image shows where the gripper goes (a cube's yaw), not only the H/16 grid that
-    # appendix A's CNN sees (not in the paper)
-    rotation_local: bool = False
 
     def __post_init__(self):
         self.cameras, self.batch_cameras = tuple(self.cameras), tuple(self.batch_cameras)
@@ -322,6 +311,7 @@ class ModelConfig:
         """A config.json's "model"; fields it lacks (written before they existed) take the value
         that model.py then had (LEGACY), so an older checkpoint rebuilds the network it was trained as."""
         fields = {f.name for f in dataclasses.fields(cls)}
+        d = {k: v for k, v in d.items() if not (k in REMOVED and v == REMOVED[k])}  # a removed option, off
         bad = sorted(set(d) - fields)
         if bad:
             raise ValueError(f"unknown ModelConfig field(s) {bad} in config")
@@ -346,6 +336,8 @@ class ModelConfig:
 
 # Values of fields added after checkpoints were written: the network those checkpoints were built as.
 LEGACY: dict[str, Any] = dict(type_embed_at="context_norm", stem="3x3+1x1", norm_groups=4, mask_obs="patch")
+# Options that were removed, with the value that meant "off": a config that has them off still loads.
+REMOVED: dict[str, Any] = dict(rotation_local=False)
 
 
 # ----------------------------------------------------------------------------- gripper map A_t
@@ -783,11 +775,9 @@ class UNetDecoder(nn.Module):
                                     + [conv_block(2 * dim, dim, groups=groups) for _ in range(depth - 1)])
         self.head_up, self.head_skip = nn.Conv2d(dim, 1, 1), nn.Conv2d(dim, 1, 1, bias=False)
 
-    def forward(self, x: torch.Tensor, skips: list[torch.Tensor], skip_weight: torch.Tensor | None = None,
-                return_hidden: bool = False):
-        """skip_weight (n, d_v): a per-sample term added to W_skip (ActionHeads' grounding logits).
-        -> logits (n, 1, H, W); with return_hidden also the last hidden map (n, d_v, H/2, W/2)
-        (`ActionHeads`' rotation_local)."""
+    def forward(self, x: torch.Tensor, skips: list[torch.Tensor], skip_weight: torch.Tensor | None = None
+                ) -> torch.Tensor:
+        """skip_weight (n, d_v): a per-sample term added to W_skip (ActionHeads' grounding logits)."""
         for i, block in enumerate(self.blocks):
             if i > 0:
                 x = torch.cat([x, skips[-i]], 1)  # (n, 2d_v, r, r) with the encoder skip at resolution r
@@ -806,7 +796,7 @@ class UNetDecoder(nn.Module):
         n, _, H, W = skips[0].shape
         s = skips[0].permute(0, 2, 3, 1).reshape(n, H * W, -1)  # (n, H*W, d_v), a view of the channels-last map
         full = torch.bmm(s, w.expand(n, -1)[:, :, None]).view(n, 1, H, W)  # (n, H*W, 1) -> (n, 1, H, W)
-        return (up + full, x) if return_hidden else up + full  # (n, 1, H, W) [, (n, d_v, H/2, W/2)]
+        return up + full  # (n, 1, H, W)
 
 
 class Attention(nn.Module):
@@ -1055,8 +1045,6 @@ class ActionHeads(nn.Module):
             conv_block(c_rot, 64, 3, 2, cfg.norm_groups), conv_block(64, 64, 3, 2, cfg.norm_groups),
             nn.AdaptiveAvgPool2d(1), nn.Flatten(),
             nn.Linear(64, 64), nn.LeakyReLU(0.02, inplace=True), nn.Linear(64, 5))
-        if cfg.rotation_local:  # W_r: the decoder's features pooled by the heatmap, into the MLP's hidden layer
-            self.rot_local = nn.Linear(K * cfg.cnn_dim, 64, bias=False)
         # offset p^o = sum_m Pr(m) E_O(m,t); Pr(m) = Softmax(W_m mean_l x~_l) (or from H_t without instruction)
         self.task_head = nn.Linear(cfg.text_dim if cfg.use_instruction else c_h, cfg.n_tasks)
         self.offset = nn.Embedding(cfg.max_steps, cfg.n_tasks * 3)  # E_O (max_steps, N_tau*3)
@@ -1079,7 +1067,7 @@ class ActionHeads(nn.Module):
             # <W_s s, u> = <s, W_s^T u>: a per-sample weight on the skip s_hw, added to the decoder's W_skip
             # (the same logits without a d_v-channel H x W map)
             ground = u @ self.ground_pix.weight.flatten(1) / cfg.cnn_dim ** 0.5  # (n*K, d_v)
-        logits, hidden = self.decoder(Ht, skips, ground, return_hidden=True)  # (n*K,1,H,W), (n*K,d_v,H/2,W/2)
+        logits = self.decoder(Ht, skips, ground)  # (n*K, 1, H, W)
         logits = logits.float().reshape(n, K * H * W)  # (n, K*H*W); float32 below even under bf16 autocast
         task_logits = None
         if task_probs is None:  # Table 2 "w/o instruction": Pr(m) from mean-pooled H_t
@@ -1096,15 +1084,9 @@ class ActionHeads(nn.Module):
         # 1x1 input (the second conv at 32 px) is garbage (nan or 5x off, run to run; docs/results.md)
         with torch.autocast(pcd.device.type, enabled=False):
             if cfg.fusion == "early":
-                h = self.rot_head[:5](Ht.float().reshape(n, K * Ht.shape[1], g, g))  # views concatenated: (n, 64)
+                r = self.rot_head(Ht.float().reshape(n, K * Ht.shape[1], g, g))  # views concatenated: (n, 5)
             else:
-                h = self.rot_head[:5](Ht.float()).view(n, K, 64).mean(1)  # late fusion: per view, averaged (n, 64)
-            if cfg.rotation_local:  # + W_r sum_{k,h,w} B_{k,h,w} z_{k,h,w}: the decoder's features where B looks
-                B2 = 4 * F.avg_pool2d(heat.detach().flatten(0, 1)[:, None], 2)  # each 2x2 block's heat (n*K,1,H/2,W/2)
-                B2 = B2.view(n, K, 1, H // 2, W // 2)  # (n, K, 1, H/2, W/2)
-                z = hidden.float().view(n, K, cfg.cnn_dim, H // 2, W // 2)  # (n, K, d_v, H/2, W/2)
-                h = h + self.rot_local((B2 * z).sum((-2, -1)).flatten(1))  # (n, K*d_v) -> (n, 64)
-            r = self.rot_head[5:](h)  # (n, 5)
+                r = self.rot_head(Ht.float()).view(n, K, 5).mean(1)  # late fusion: per view, averaged (n, 5)
         return {"position": p_e + p_o, "position_expected": p_e, "position_offset": p_o, "heatmap_logp": logp,
                 "rotation": F.normalize(r[:, :4], dim=-1), "gripper": torch.sigmoid(r[:, 4]),
                 "gripper_logit": r[:, 4], "heatmap": heat, "task_logits_step": task_logits}

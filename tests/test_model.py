@@ -229,6 +229,10 @@ def test_a_config_written_before_a_field_existed_rebuilds_the_network_it_was_tra
     assert ModelConfig.from_dict(ModelConfig(image_size=S).to_dict()) == ModelConfig(image_size=S)
     net = Hiveformer(cfg)
     assert net.instr_norm.bias is None and net.encoder.down[0][1].num_groups == 4
+    # a removed option loads while it is off (its old default), and is refused by name when it is on
+    assert ModelConfig.from_dict({**old, "rotation_local": False}) == cfg
+    with pytest.raises(ValueError, match="rotation_local"):
+        ModelConfig.from_dict({**old, "rotation_local": True})
 
 
 def test_which_type_embedding_rows_are_exact_reparameterisations_by_folding():
@@ -881,41 +885,6 @@ def test_grounding_logits_are_a_bilinear_pixel_instruction_term():
         logits_net = torch.log(net(b)["heatmap"][:, 0].reshape(2, -1)) * cfg.heatmap_temperature
         diff = (logits_net - logits_plain) - manual_extra.reshape(2, -1)  # equal up to a per-row constant (softmax)
         assert torch.allclose(diff - diff.mean(1, keepdim=True), torch.zeros_like(diff), atol=1e-4)
-
-
-def test_rotation_local_reads_the_decoder_features_where_the_heatmap_looks():
-    """rotation_local: the rotation / gripper MLP gets W_r sum_{k,h,w} B_{k,h,w} z_{k,h,w} (z the decoder's
-    last H/2 map, B pooled to H/2, detached) added to its hidden layer. Checked against that sum written
-    out with the pieces of the network; off, the head is appendix A's; the heatmap gets no rotation gradient."""
-    net, cfg = make(rotation_local=True, dropout=0.0)
-    b = dummy_batch(cfg, 1, 1)
-    captured = {}
-    hook = net.heads.decoder.register_forward_hook(lambda m, i, o: captured.update(hidden=o[1]))
-    with torch.no_grad():
-        out = net(b)
-    hook.remove()
-    K, H = len(cfg.cameras), cfg.image_size
-    heat = out["heatmap"][0, 0]  # (K, H, W), sums to 1
-    B2 = heat.view(K, H // 2, 2, H // 2, 2).sum((2, 4))  # the heat of each 2x2 block
-    z = captured["hidden"].view(K, cfg.cnn_dim, H // 2, H // 2)
-    local = torch.einsum("khw,kchw->kc", B2, z).flatten()  # (K*d_v,)
-    with torch.no_grad():  # rebuild the head's output from its parts
-        Ht_hook = {}
-        h2 = net.heads.rot_head[0].register_forward_hook(lambda m, i, o: Ht_hook.update(x=i[0]))
-        net(b)
-        h2.remove()
-        hidden = net.heads.rot_head[:5](Ht_hook["x"]) + net.heads.rot_local(local)[None]
-        r = net.heads.rot_head[5:](hidden)
-    assert close(F.normalize(r[:, :4], dim=-1), out["rotation"][0], 1e-5)
-    assert close(torch.sigmoid(r[:, 4]), out["gripper"][0], 1e-5)
-    # the heatmap is detached on this path: a rotation-only loss leaves the decoder's logit head untouched
-    net.train()
-    net.heads.rot_local.weight.data.normal_()
-    out = net(b)
-    out["rotation"].sum().backward()
-    assert net.heads.decoder.head_up.weight.grad is None or not net.heads.decoder.head_up.weight.grad.any()
-    assert net.heads.decoder.blocks[-1][0].weight.grad.abs().sum() > 0  # but the features z learn from it
-    assert not hasattr(make()[0].heads, "rot_local")
 
 
 def test_decoder_full_resolution_term_equals_the_1x1_convolutions_it_replaces():

@@ -2024,17 +2024,12 @@ def make(task: "str | Task", image_size: int | Sequence[int] = 128, cameras: str
                record_dense=record_dense, render_mode=render_mode)
 
 
-def gym_make(task: str, **kwargs: Any) -> Env:
-    """gymnasium's entry point for the ids of GYM_IDS: the Env that make(task, **kwargs) builds."""
-    return make(task, **kwargs)
-
-
 # Every task as a gymnasium id: gymnasium.make("hiveformer/push_buttons-v0", image_size=64). No
 # max_episode_steps: the env truncates its episodes itself (Task.max_steps).
 GYM_IDS: dict[str, str] = {name: f"hiveformer/{name}-v0" for name in TASKS}
 for _name, _id in GYM_IDS.items():
     if _id not in gymnasium.registry:  # sim imported a second time (as __main__ and as sim): registered already
-        gymnasium.register(id=_id, entry_point="sim:gym_make", kwargs={"task": _name})
+        gymnasium.register(id=_id, entry_point="sim:make", kwargs={"task": _name})  # make(task, **kwargs)
 
 
 def variation_ids(task: str, split: str = "all") -> list[int]:
@@ -2060,6 +2055,12 @@ def _spell(colour: str, rng: np.random.Generator) -> str:
 
 def _pick(rng: np.random.Generator, options: Sequence[str]) -> str:
     return options[int(rng.integers(len(options)))]
+
+
+def _dress(body: str, rng: np.random.Generator) -> str:
+    """A politeness prefix, an ending, and a capital half of the time."""
+    text = _pick(rng, POLITE) + body + _pick(rng, ENDINGS)
+    return text[0].upper() + text[1:] if rng.random() < 0.5 else text
 
 
 def _and_list(items: list[str], rng: np.random.Generator) -> str:
@@ -2110,8 +2111,7 @@ def sequence_paraphrase(colours: list[str], rng: np.random.Generator, verbs: Seq
                                    f"{v} the {c[1]} {noun} after the {c[0]} one"))
             else:
                 body = f"{v} the {c[0]} {noun} first, the {c[1]} one second and the {c[2]} one third"
-    text = _pick(rng, POLITE) + body + _pick(rng, ENDINGS)
-    return text[0].upper() + text[1:] if rng.random() < 0.5 else text
+    return _dress(body, rng)
 
 
 def tower_paraphrase(colours: list[str], rng: np.random.Generator) -> str:
@@ -2136,8 +2136,7 @@ def tower_paraphrase(colours: list[str], rng: np.random.Generator) -> str:
         else:
             way_up = _pick(rng, ("bottom to top", "from the bottom up"))
             body = f"stack the {_and_list(c, rng)} {n}s on the target, {way_up}"
-    text = _pick(rng, POLITE) + body + _pick(rng, ENDINGS)
-    return text[0].upper() + text[1:] if rng.random() < 0.5 else text
+    return _dress(body, rng)
 
 
 PARAPHRASED_TASKS = ("push_buttons", "tower")  # the tasks with a paraphrase grammar

@@ -77,7 +77,7 @@ def test_importing_sim_a_second_time_registers_nothing_twice(monkeypatch):
         spec.loader.exec_module(again)  # runs the registration again
     assert not [str(w.message) for w in caught if "Overriding" in str(w.message)]
     env = gymnasium.make(sim.GYM_IDS["push_button"], image_size=32, cameras="wrist")
-    assert type(env.unwrapped) is sim.Env  # still the entry point "sim:gym_make"
+    assert type(env.unwrapped) is sim.Env  # the entry point is sim.make
     env.close()
 
 
